@@ -1,0 +1,3 @@
+from hodata.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,164 @@
+"""``hodata`` command line: convert, verify, generate, demo.
+
+Exit codes: 0 success; 1 the work ran but found problems (verify failures, --strict stop);
+2 bad argument, path or tree (one line on stderr, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from hodata import __version__
+from hodata.errors import UsageError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage + message by default)
+        raise UsageError(message)
+
+
+def _partition(text: str) -> tuple[int, int]:
+    try:
+        k, n = text.split("/")
+        return int(k), int(n)
+    except ValueError:
+        raise UsageError(f"--partition {text}: expected K/N, e.g. 0/4") from None
+
+
+def _add_convert_args(p: argparse.ArgumentParser) -> None:
+    from hodata.sources import SOURCES
+
+    p.add_argument("--dataset", required=True, choices=sorted(SOURCES), help="dataset source")
+    p.add_argument("--root", required=True, type=Path, help="root of the dataset as downloaded")
+    p.add_argument("--split", required=True, help="preset (see `hodata presets`)")
+    p.add_argument("--out", required=True, type=Path, help="directory that receives shards, index and manifest")
+    p.add_argument("--name", help="shard name prefix (default: <dataset>-<split>)")
+    p.add_argument("--shard-size", type=int, default=1000, help="samples per shard (default 1000)")
+    p.add_argument("--workers", type=int, default=max(1, min(os.cpu_count() or 1, 8)), help="local processes")
+    p.add_argument("--partition", type=_partition, default=(0, 1), metavar="K/N",
+                   help="convert only shards i with i %% N == K (job arrays share one --out)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", dest="resume", action="store_true", default=True,
+                   help="skip completed shards (default)")
+    g.add_argument("--overwrite", "--no-resume", dest="resume", action="store_false",
+                   help="discard what --out holds and start again")
+    p.add_argument("--dry-run", action="store_true", help="write only the plan (index.parquet), read no images")
+    p.add_argument("--strict", action="store_true", help="stop at the first bad sample")
+    p.add_argument("--with", dest="extras", default="", help="extras, comma-separated: depth,seg")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for cls in SOURCES.values():
+        cls.add_arguments(p)
+
+
+def cmd_convert(args) -> int:
+    from hodata.sources import SOURCES
+    from hodata.writer import ConvertOptions, StrictStop, convert
+
+    cls = SOURCES[args.dataset]
+    source = cls(args.root, cls.options_from_args(args))
+    if args.split not in cls.PRESETS:
+        raise UsageError(f"--split {args.split}: unknown {args.dataset} preset (choose from {', '.join(cls.PRESETS)})")
+    if args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: must be >= 1")
+    extras = tuple(sorted(e for e in args.extras.split(",") if e))
+    opts = ConvertOptions(out=args.out, name=args.name or f"{args.dataset}-{args.split}", shard_size=args.shard_size,
+                          workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
+                          dry_run=args.dry_run, extras=extras, progress=not args.no_progress)
+    for w in source.warnings:
+        print(f"hodata: warning: {w}", file=sys.stderr)
+    try:
+        summary = convert(source, args.split, opts)
+    except StrictStop as e:
+        print(f"hodata: stopped (--strict) at the first bad sample: {e}", file=sys.stderr)
+        return 1
+    print(summary["line"])
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from hodata.verify import verify
+
+    report = verify(args.dir, decode_images=not args.no_decode)
+    for line in report.lines():
+        print(line)
+    return 0 if report.ok else 1
+
+
+def cmd_presets(args) -> int:
+    from hodata.sources import SOURCES
+
+    for name, cls in sorted(SOURCES.items()):
+        if args.dataset and name != args.dataset:
+            continue
+        print(f"{name}: {cls.description}")
+        for p in cls.PRESETS.values():
+            size = f"{p.official_size:,}" if p.official_size else "-"
+            print(f"  {p.name:<14} {size:>9}  {p.description}")
+    return 0
+
+
+def cmd_generate(args) -> int:
+    from hodata.fixtures import dexycb
+
+    gens = {"dexycb": lambda: dexycb.generate(args.out, subjects=tuple(args.subjects), seed=args.seed,
+                                              frames_per_sequence=None if args.frames == 0 else args.frames,
+                                              meta_only=args.meta_only)}
+    if args.dataset not in gens:
+        raise UsageError(f"generate {args.dataset}: no generator (available: {', '.join(gens)})")
+    g = gens[args.dataset]()
+    print(f"generated {args.dataset} tree at {g.root} ({len(g.frames)} sequences)")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from hodata.demo import run_demo
+
+    return run_demo(Path(args.out), workers=args.workers)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hodata", description="Hand-object datasets as sharded WebDataset outputs")
+    p.add_argument("--version", action="version", version=f"hodata {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    c = sub.add_parser("convert", help="convert a dataset preset into shards")
+    _add_convert_args(c)
+    c.set_defaults(func=cmd_convert)
+    v = sub.add_parser("verify", help="check every shard of an output against its manifest and the schema")
+    v.add_argument("dir", type=Path)
+    v.add_argument("--no-decode", action="store_true", help="skip decoding the images (checksums and arrays only)")
+    v.set_defaults(func=cmd_verify)
+    pr = sub.add_parser("presets", help="list the presets of every dataset with their official sizes")
+    pr.add_argument("--dataset")
+    pr.set_defaults(func=cmd_presets)
+    g = sub.add_parser("generate", help="write a small synthetic tree in a dataset's real layout")
+    g.add_argument("dataset")
+    g.add_argument("--out", required=True, type=Path)
+    g.add_argument("--subjects", type=int, nargs="+", default=[0], help="subject indices 0-9")
+    g.add_argument("--frames", type=int, default=1, help="frames per sequence (0 = the real counts)")
+    g.add_argument("--meta-only", action="store_true", help="no frame files (enough for --dry-run)")
+    g.add_argument("--seed", type=int, default=0)
+    g.set_defaults(func=cmd_generate)
+    d = sub.add_parser("demo", help="generate sample data, convert it, verify it, print the summary")
+    d.add_argument("--out", default="demo_out", help="working directory (default ./demo_out)")
+    d.add_argument("--workers", type=int, default=2)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.func(args) or 0)
+    except UsageError as e:
+        print(f"hodata: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hodata: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

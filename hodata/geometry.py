@@ -1,0 +1,66 @@
+"""Small geometric helpers shared by converters, statistics and the loader."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rigid(R, t) -> np.ndarray:
+    """4x4 homogeneous transform from a 3x3 rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, dtype=np.float64)
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def transform_points(T, points) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points."""
+    T = np.asarray(T, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def invert_rigid(T) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (rotation transposed, not a general inverse)."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[:3, :3]
+    return rigid(R.T, -R.T @ T[:3, 3])
+
+
+def axis_angle_to_matrix(rvec) -> np.ndarray:
+    """Rodrigues' formula for one axis-angle vector (3,) -> (3, 3)."""
+    r = np.asarray(rvec, dtype=np.float64).reshape(3)
+    theta = float(np.linalg.norm(r))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = r / theta
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
+
+
+def project(points, K) -> np.ndarray:
+    """Pinhole projection of camera-frame (N, 3) points with intrinsics K -> (N, 2) pixels."""
+    pts = np.asarray(points, dtype=np.float64)
+    q = pts @ np.asarray(K, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[:, :2] / q[:, 2:3]
+
+
+def min_distance_brute(a, b, chunk: int = 4096) -> float:
+    """Minimum Euclidean distance between point sets a (N, 3) and b (M, 3), exhaustively."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    best = np.inf
+    for s in range(0, len(b), chunk):
+        d2 = ((a[:, None, :] - b[None, s : s + chunk, :]) ** 2).sum(-1)
+        best = min(best, float(d2.min()))
+    return float(np.sqrt(best))
+
+
+def box_from_points(points2d) -> np.ndarray:
+    """Axis-aligned box [x_min, y_min, x_max, y_max] of finite 2D points; NaN if none."""
+    p = np.asarray(points2d, dtype=np.float64)
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) == 0:
+        return np.full(4, np.nan)
+    return np.array([p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()])

@@ -1,0 +1,104 @@
+"""Image bytes: format sniffing, size from the header, cheap integrity checks, decoding.
+
+Conversion passes the source file's bytes through unchanged, so it never decodes in the hot
+path; it reads the size from the header and checks the end-of-image marker, which catches
+the common truncated download. ``decode`` is the full check (used by ``hodata verify``).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import cv2
+import numpy as np
+
+from hodata.errors import SampleError
+
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers that carry the image size (not DHT/JPG/DAC).
+_SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_format(data: bytes) -> str:
+    """'jpg' or 'png' from the magic bytes; SampleError otherwise."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpg"
+    if data[:8] == _PNG_SIG:
+        return "png"
+    raise SampleError("image is neither JPEG nor PNG")
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    i = 2
+    n = len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise SampleError("corrupt JPEG header")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _SOF_MARKERS:
+            if i + 9 > n:
+                break
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return int(w), int(h)
+        i += 2 + length
+    raise SampleError("JPEG without a size header (truncated?)")
+
+
+def image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) read from the JPEG/PNG header, without decoding."""
+    fmt = image_format(data)
+    if fmt == "png":
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise SampleError("corrupt PNG header")
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    return _jpeg_size(data)
+
+
+def check_complete(data: bytes) -> None:
+    """Raise SampleError if the file is visibly truncated (no EOI / IEND at the end)."""
+    fmt = image_format(data)
+    if fmt == "jpg":
+        # Some encoders pad after EOI; look in the last few bytes.
+        if b"\xff\xd9" not in data[-64:]:
+            raise SampleError("JPEG is truncated (no end-of-image marker)")
+    else:
+        tail = data[-12:]
+        if len(data) < 57 or tail[4:8] != b"IEND" or zlib.crc32(b"IEND") != struct.unpack(">I", tail[8:12])[0]:
+            raise SampleError("PNG is truncated (no IEND chunk)")
+
+
+def probe(data: bytes) -> tuple[str, int, int]:
+    """Format, width and height of complete image bytes; SampleError when unusable."""
+    if len(data) == 0:
+        raise SampleError("image file is empty")
+    fmt = image_format(data)
+    check_complete(data)
+    w, h = image_size(data)
+    if w <= 0 or h <= 0:
+        raise SampleError(f"image has invalid size {w}x{h}")
+    return fmt, w, h
+
+
+def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Decode image bytes with OpenCV (BGR for colour); SampleError if undecodable."""
+    arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    if arr is None:
+        raise SampleError("image bytes do not decode")
+    return arr
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """Lossless PNG bytes with fixed settings (so shards stay byte-reproducible)."""
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise SampleError("PNG encoding failed")
+    return buf.tobytes()

@@ -1,0 +1,183 @@
+"""The object table: each distinct object of an output stored once.
+
+``objects.npz`` (plain arrays, ``allow_pickle=False``) holds, for object ``i`` of ``ids``:
+canonical vertices ``vertices[vertex_offsets[i]:vertex_offsets[i+1]]`` (metres, the
+object's own model frame — the frame ``obj_pose`` maps from), faces likewise (indices
+local to the object), and ``surface_points[i]``: a fixed number of points sampled
+uniformly on the surface with a seed derived from the object id. ``objects.json`` lists
+the source file and its sha256 per object and any object that failed to load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hodata import geometry
+from hodata.errors import SampleError
+
+TABLE_FILE = "objects.npz"
+INFO_FILE = "objects.json"
+DEFAULT_SURFACE_POINTS = 4096
+
+
+def load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (float64, as in the file) and triangle faces of a mesh file (OBJ, PLY, ...).
+
+    A multi-part scene is concatenated into one mesh. Raises SampleError with the path.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise SampleError(f"object model missing: {path}")
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
+    except Exception as e:  # noqa: BLE001 - trimesh raises many types on bad files
+        raise SampleError(f"object model unreadable: {path} ({type(e).__name__}: {e})") from None
+    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or len(f) == 0 or not np.isfinite(v).all():
+        raise SampleError(f"object model has no usable geometry: {path}")
+    return v, f
+
+
+def sample_surface(vertices, faces, count: int, seed: int) -> np.ndarray:
+    """``count`` points uniformly distributed over the mesh surface (area-weighted), seeded."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(pts, dtype=np.float64)
+
+
+def object_seed(object_id: str, base_seed: int = 0) -> int:
+    return (zlib.crc32(object_id.encode("utf-8")) ^ base_seed) & 0x7FFFFFFF
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class ObjectTable:
+    ids: list[str]
+    vertices: list[np.ndarray]
+    faces: list[np.ndarray]
+    surface_points: np.ndarray  # (n, P, 3)
+    info: dict = field(default_factory=dict)
+    _trees: dict = field(default_factory=dict, repr=False)
+
+    def __contains__(self, object_id: str) -> bool:
+        return object_id in self._index
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def _index(self) -> dict[str, int]:
+        idx = self.__dict__.get("_idx")
+        if idx is None or len(idx) != len(self.ids):
+            idx = {o: i for i, o in enumerate(self.ids)}
+            self.__dict__["_idx"] = idx
+        return idx
+
+    def get(self, object_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        i = self._index[object_id]
+        return self.vertices[i], self.faces[i], self.surface_points[i]
+
+    def posed_vertices(self, object_id: str, pose) -> np.ndarray:
+        return geometry.transform_points(pose, self.get(object_id)[0])
+
+    def min_distance(self, object_id: str, pose, points) -> float:
+        """Minimum distance (m) between camera-frame ``points`` and the posed object vertices.
+
+        Uses a KD-tree of the canonical vertices; the points are moved into the object frame
+        instead of moving every vertex (a rigid pose preserves distances).
+        """
+        tree = self._trees.get(object_id)
+        if tree is None:
+            from scipy.spatial import cKDTree
+
+            tree = self._trees[object_id] = cKDTree(self.get(object_id)[0])
+        local = geometry.transform_points(geometry.invert_rigid(pose), points)
+        d, _ = tree.query(local, k=1)
+        return float(np.min(d))
+
+    def save(self, out_dir: Path) -> None:
+        out_dir = Path(out_dir)
+        n = len(self.ids)
+        voff = np.zeros(n + 1, dtype=np.int64)
+        foff = np.zeros(n + 1, dtype=np.int64)
+        for i in range(n):
+            voff[i + 1] = voff[i] + len(self.vertices[i])
+            foff[i + 1] = foff[i] + len(self.faces[i])
+        arrays = {
+            "ids": np.array(self.ids, dtype=str) if n else np.zeros(0, dtype="<U1"),
+            "vertex_offsets": voff,
+            "vertices": (np.concatenate(self.vertices) if n else np.zeros((0, 3))).astype(np.float32),
+            "face_offsets": foff,
+            "faces": (np.concatenate(self.faces) if n else np.zeros((0, 3))).astype(np.int32),
+            "surface_points": np.asarray(self.surface_points, dtype=np.float32).reshape(n, -1, 3) if n else np.zeros((0, 0, 3), np.float32),
+        }
+        tmp = out_dir / (TABLE_FILE + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, out_dir / TABLE_FILE)
+        tmp = out_dir / (INFO_FILE + ".tmp")
+        tmp.write_text(json.dumps(self.info, sort_keys=True, indent=1))
+        os.replace(tmp, out_dir / INFO_FILE)
+
+    @classmethod
+    def load(cls, out_dir: Path) -> "ObjectTable":
+        out_dir = Path(out_dir)
+        with np.load(out_dir / TABLE_FILE, allow_pickle=False) as z:
+            ids = [str(x) for x in z["ids"]]
+            voff, foff = z["vertex_offsets"], z["face_offsets"]
+            V, F = z["vertices"].astype(np.float64), z["faces"].astype(np.int64)
+            sp = z["surface_points"].astype(np.float64)
+        info = json.loads((out_dir / INFO_FILE).read_text()) if (out_dir / INFO_FILE).exists() else {}
+        return cls(ids=ids, vertices=[V[voff[i]:voff[i + 1]] for i in range(len(ids))],
+                   faces=[F[foff[i]:foff[i + 1]] for i in range(len(ids))], surface_points=sp, info=info)
+
+
+def _load_one(args):
+    object_id, path, n_points, base_seed, source_root = args
+    try:
+        v, f = load_mesh(path)
+        pts = sample_surface(v, f, n_points, object_seed(object_id, base_seed))
+        rel = os.path.relpath(path, source_root) if source_root else str(path)
+        return object_id, (v, f, pts, {"source": rel, "sha256": _sha256(path), "vertices": len(v), "faces": len(f)}), None
+    except SampleError as e:
+        return object_id, None, str(e)
+
+
+def build(paths: dict[str, Path], *, n_points: int = DEFAULT_SURFACE_POINTS, seed: int = 0,
+          pool=None, source_root: Path | None = None) -> ObjectTable:
+    """Load every object of ``paths`` (id -> model file) once; failures are kept in ``info``."""
+    jobs = [(oid, Path(p), n_points, seed, str(source_root) if source_root else None) for oid, p in sorted(paths.items())]
+    results = pool.map(_load_one, jobs) if pool is not None and len(jobs) > 1 else [_load_one(j) for j in jobs]
+    ids, V, F, P, objects, failed = [], [], [], [], {}, {}
+    for oid, ok, err in results:
+        if ok is None:
+            failed[oid] = err
+            continue
+        v, f, pts, meta = ok
+        ids.append(oid)
+        V.append(v)
+        F.append(f)
+        P.append(pts)
+        objects[oid] = meta
+    sp = np.stack(P) if P else np.zeros((0, n_points, 3))
+    info = {"surface_points": n_points, "seed": seed, "objects": objects, "failed": failed}
+    return ObjectTable(ids=ids, vertices=V, faces=F, surface_points=sp, info=info)

@@ -1,0 +1,95 @@
+"""The interface every dataset source implements.
+
+A source knows one dataset's on-disk layout and nothing about shards. It
+
+* validates its root (``__init__``; raise UsageError for a tree that is not the dataset),
+* enumerates the ordered candidate samples of a preset (``enumerate``: columns of plan rows,
+  cheap — it may read per-sequence metadata, never images),
+* optionally filters candidates (``filter_rows``; reads annotations only),
+* names the model file of each object (``object_paths``),
+* reads one planned sample into the schema (``read``; raise SampleError for a bad sample).
+
+Presets are data (``PRESETS``): what the split is, its official size, its filters.
+"""
+
+from __future__ import annotations
+
+import argparse
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar
+
+from hodata.schema import Sample
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    official_size: int | None = None
+    filters: tuple[str, ...] = ()  # names of filter stages, applied in order
+    params: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FilterOutcome:
+    """How far a candidate got: ``passed`` stages of the preset's filters, or a reject reason."""
+
+    passed: int
+    reject: str | None = None
+
+
+class Source(ABC):
+    name: ClassVar[str]
+    description: ClassVar[str] = ""
+    licence: ClassVar[str] = ""
+    # Identifier columns of index.parquet and their arrow types ("string", "int64").
+    id_columns: ClassVar[dict[str, str]]
+    PRESETS: ClassVar[dict[str, Preset]]
+    extras_supported: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, root: Path, options: dict | None = None):
+        self.root = Path(root)
+        self.options = dict(options or {})
+        self.warnings: list[str] = []
+
+    # --- command line ---------------------------------------------------------
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Add the dataset's own ``convert`` options."""
+
+    @classmethod
+    def options_from_args(cls, args: argparse.Namespace) -> dict:
+        return {}
+
+    # --- planning -------------------------------------------------------------
+    @abstractmethod
+    def enumerate(self, preset: str) -> dict[str, list]:
+        """Ordered candidates of a preset as columns: ``key``, ``object_id``, the id columns,
+        plus any private columns the source needs in ``read``. Sequence-level problems go to
+        ``self.plan_rejects`` (list of dicts with ``reason``)."""
+
+    def filter_stages(self, preset: str) -> list[dict]:
+        """Name and parameters of each filter stage of the preset (for the manifest)."""
+        return []
+
+    def filter_rows(self, preset: str, rows: list[dict], objects) -> list[FilterOutcome]:
+        """Evaluate the preset's filters on plan rows (only called when it has filters)."""
+        raise NotImplementedError
+
+    @abstractmethod
+    def object_paths(self, object_ids: set[str]) -> dict[str, Path]:
+        """Model file of every object id."""
+
+    # --- reading --------------------------------------------------------------
+    @abstractmethod
+    def read(self, row: dict, extras: tuple[str, ...] = ()) -> Sample:
+        """One planned sample in the schema; SampleError when it cannot be converted."""
+
+    def fingerprint(self) -> dict:
+        """What, besides root and preset, changes the output (goes into the plan check)."""
+        return {"options": self.options}
+
+    def manifest_extra(self, preset: str) -> dict:
+        return {}

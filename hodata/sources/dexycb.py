@@ -1,0 +1,377 @@
+"""DexYCB (Chao et al., CVPR 2021) in the layout of the official release.
+
+Splits follow the dex-ycb-toolkit exactly (reference dexycb.md §3): subjects in index order,
+their sequences in sorted-name order, then camera-major over the selected serials, frames
+0 .. num_frames-1. DexYCB⁻ (``minus-*``) is S0 restricted to annotated frames whose grasped
+object lies within ``--contact-mm`` of the hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from hodata import geometry, schema
+from hodata.errors import SampleError, UsageError
+from hodata.sources.base import FilterOutcome, Preset, Source
+
+# Subject folders by index; old downloads use person names with the same date prefix.
+SUBJECTS = (
+    "20200709-subject-01", "20200813-subject-02", "20200820-subject-03", "20200903-subject-04",
+    "20200908-subject-05", "20200918-subject-06", "20200928-subject-07", "20201002-subject-08",
+    "20201015-subject-09", "20201022-subject-10",
+)
+SERIALS = (
+    "836212060125", "839512060362", "840412060917", "841412060263",
+    "932122060857", "932122060861", "932122061900", "932122062010",
+)
+YCB_CLASSES = {
+    1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 4: "005_tomato_soup_can",
+    5: "006_mustard_bottle", 6: "007_tuna_fish_can", 7: "008_pudding_box", 8: "009_gelatin_box",
+    9: "010_potted_meat_can", 10: "011_banana", 11: "019_pitcher_base", 12: "021_bleach_cleanser",
+    13: "024_bowl", 14: "025_mug", 15: "035_power_drill", 16: "036_wood_block", 17: "037_scissors",
+    18: "040_large_marker", 19: "051_large_clamp", 20: "052_extra_large_clamp", 21: "061_foam_brick",
+}
+SEQUENCES_PER_SUBJECT = 100
+IMAGE_SIZE = (640, 480)
+
+_ALL_SUBJECTS = tuple(range(10))
+_ALL_SERIALS = tuple(range(8))
+_ALL_SEQ = tuple(range(SEQUENCES_PER_SUBJECT))
+_S3_VAL_BLOCKS = (3, 19)
+_S3_TEST_BLOCKS = (7, 11, 15)
+
+# The toolkit's selection table (dexycb.md §3.1): subject, serial and sequence indices.
+SPLITS = {
+    "s0-train": (_ALL_SUBJECTS, _ALL_SERIALS, tuple(i for i in _ALL_SEQ if i % 5 != 4)),
+    "s0-val": ((0, 1), _ALL_SERIALS, tuple(i for i in _ALL_SEQ if i % 5 == 4)),
+    "s0-test": (tuple(range(2, 10)), _ALL_SERIALS, tuple(i for i in _ALL_SEQ if i % 5 == 4)),
+    "s1-train": ((0, 1, 2, 3, 4, 5, 9), _ALL_SERIALS, _ALL_SEQ),
+    "s1-val": ((6,), _ALL_SERIALS, _ALL_SEQ),
+    "s1-test": ((7, 8), _ALL_SERIALS, _ALL_SEQ),
+    "s2-train": (_ALL_SUBJECTS, tuple(range(6)), _ALL_SEQ),
+    "s2-val": (_ALL_SUBJECTS, (6,), _ALL_SEQ),
+    "s2-test": (_ALL_SUBJECTS, (7,), _ALL_SEQ),
+    "s3-train": (_ALL_SUBJECTS, _ALL_SERIALS, tuple(i for i in _ALL_SEQ if i // 5 not in _S3_VAL_BLOCKS + _S3_TEST_BLOCKS)),
+    "s3-val": (_ALL_SUBJECTS, _ALL_SERIALS, tuple(i for i in _ALL_SEQ if i // 5 in _S3_VAL_BLOCKS)),
+    "s3-test": (_ALL_SUBJECTS, _ALL_SERIALS, tuple(i for i in _ALL_SEQ if i // 5 in _S3_TEST_BLOCKS)),
+}
+OFFICIAL_SIZES = {
+    "s0-train": 465504, "s0-val": 23200, "s0-test": 93264,
+    "s1-train": 407088, "s1-val": 58592, "s1-test": 116288,
+    "s2-train": 436476, "s2-val": 72746, "s2-test": 72746,
+    "s3-train": 436416, "s3-val": 58192, "s3-test": 87360,
+}
+MINUS_FILTERS = ("annotated", "contact")
+DEFAULT_CONTACT_MM = 10.0
+
+_SETUP_DESCRIPTION = {"s0": "default", "s1": "unseen subjects", "s2": "unseen views", "s3": "unseen grasped objects"}
+PRESETS = {
+    name: Preset(name, f"official {name[:2].upper()} ({_SETUP_DESCRIPTION[name[:2]]}) {name[3:]} split",
+                 official_size=OFFICIAL_SIZES[name])
+    for name in SPLITS
+}
+for _split in ("train", "val", "test"):
+    PRESETS[f"minus-{_split}"] = Preset(
+        f"minus-{_split}",
+        f"DexYCB⁻: s0-{_split} frames with hand and grasped-object pose, hand within the contact threshold of the object",
+        filters=MINUS_FILTERS, params={"base": f"s0-{_split}"})
+
+_SUBJECT_RE = re.compile(r"^(\d{8})-")
+_SEQUENCE_RE = re.compile(r"^\d{8}_\d{6}$")
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except FileNotFoundError:
+        raise SampleError(f"missing {path}") from None
+    except (OSError, yaml.YAMLError) as e:
+        raise SampleError(f"unreadable {path} ({type(e).__name__})") from None
+    if not isinstance(data, dict):
+        raise SampleError(f"{path} is not a YAML mapping")
+    return data
+
+
+class DexYCB(Source):
+    name = "dexycb"
+    description = "DexYCB: 10 subjects x 1000 grasp sequences x 8 cameras, 640x480, MANO and YCB object poses"
+    licence = ("DexYCB terms of use apply (see the DexYCB site); converted shards are for local research use "
+               "and must not be redistributed until the terms are checked.")
+    id_columns = {"subject": "string", "sequence": "string", "serial": "string", "frame": "int64"}
+    PRESETS = PRESETS
+    extras_supported = ("depth", "seg")
+
+    def __init__(self, root, options=None):
+        super().__init__(root, options)
+        self.options.setdefault("contact_mm", DEFAULT_CONTACT_MM)
+        self.options.setdefault("contact_points", "joints")
+        if not self.root.is_dir():
+            raise UsageError(f"--root {self.root}: not a directory")
+        if not (self.root / "calibration").is_dir():
+            raise UsageError(f"--root {self.root}: not a DexYCB tree (no calibration/ folder)")
+        by_date = {s[:8]: i for i, s in enumerate(SUBJECTS)}
+        self.subject_dirs: dict[int, str] = {}
+        for d in sorted(p.name for p in self.root.iterdir() if p.is_dir()):
+            m = _SUBJECT_RE.match(d)
+            if m and m.group(1) in by_date:
+                self.subject_dirs[by_date[m.group(1)]] = d
+        if not self.subject_dirs:
+            raise UsageError(f"--root {self.root}: not a DexYCB tree (no 2020MMDD-subject-NN folders)")
+        missing = [SUBJECTS[i] for i in range(10) if i not in self.subject_dirs]
+        if missing:
+            self.warnings.append(f"tree lacks {len(missing)} of 10 subjects: {', '.join(missing)}")
+        if self.options["contact_points"] not in ("joints", "verts"):
+            raise UsageError(f"--contact-points {self.options['contact_points']}: expected joints or verts")
+        if self.options["contact_points"] == "verts":
+            raise UsageError("--contact-points verts needs MANO files (--mano-dir), which this version cannot use yet; "
+                             "use --contact-points joints")
+        if not self.options["contact_mm"] > 0:
+            raise UsageError(f"--contact-mm {self.options['contact_mm']}: must be > 0")
+        self._sequences: dict[int, list[str]] = {}
+        self._meta: dict[tuple[str, str], dict] = {}
+        self._K: dict[str, np.ndarray] = {}
+        self._betas: dict[str, np.ndarray] = {}
+        self.plan_rejects: list[dict] = []
+
+    # --- command line ---------------------------------------------------------
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        g = parser.add_argument_group("dexycb")
+        g.add_argument("--contact-mm", type=float, default=DEFAULT_CONTACT_MM,
+                       help="DexYCB⁻ threshold: keep a frame when hand and object are at most this far apart (mm)")
+        g.add_argument("--contact-points", choices=("joints", "verts"), default="joints",
+                       help="hand points for the DexYCB⁻ distance: the 21 joints, or the 778 MANO vertices")
+
+    @classmethod
+    def options_from_args(cls, args) -> dict:
+        return {"contact_mm": float(args.contact_mm), "contact_points": args.contact_points}
+
+    def fingerprint(self) -> dict:
+        return {"options": self.options}
+
+    # --- tree -----------------------------------------------------------------
+    def sequences(self, subject_idx: int) -> list[str]:
+        if subject_idx not in self._sequences:
+            sdir = self.root / self.subject_dirs[subject_idx]
+            seqs = sorted(p.name for p in sdir.iterdir() if p.is_dir() and _SEQUENCE_RE.match(p.name))
+            if len(seqs) != SEQUENCES_PER_SUBJECT:
+                raise UsageError(f"{sdir}: expected {SEQUENCES_PER_SUBJECT} sequence folders, found {len(seqs)} "
+                                 "(the official splits are defined on the complete tree)")
+            self._sequences[subject_idx] = seqs
+        return self._sequences[subject_idx]
+
+    def meta(self, subject: str, sequence: str) -> dict:
+        k = (subject, sequence)
+        if k not in self._meta:
+            path = self.root / subject / sequence / "meta.yml"
+            m = _read_yaml(path)
+            try:
+                serials = [str(s) for s in m["serials"]]
+                num_frames = int(m["num_frames"])
+                ycb_ids = [int(i) for i in m["ycb_ids"]]
+                grasp_ind = int(m["ycb_grasp_ind"])
+                side = str(m["mano_sides"][0])
+                calib = str(m["mano_calib"][0])
+            except (KeyError, TypeError, ValueError, IndexError) as e:
+                raise SampleError(f"{path}: missing or malformed key ({type(e).__name__}: {e})") from None
+            if not 0 <= grasp_ind < len(ycb_ids) or ycb_ids[grasp_ind] not in YCB_CLASSES:
+                raise SampleError(f"{path}: ycb_grasp_ind {grasp_ind} does not index a YCB id in {ycb_ids}")
+            if side not in ("right", "left") or num_frames < 0:
+                raise SampleError(f"{path}: bad mano_sides {side!r} or num_frames {num_frames}")
+            self._meta[k] = {"serials": serials, "num_frames": num_frames, "ycb_ids": ycb_ids,
+                             "grasp_ind": grasp_ind, "side": side, "mano_calib": calib,
+                             "object_id": YCB_CLASSES[ycb_ids[grasp_ind]]}
+        return self._meta[k]
+
+    def intrinsics(self, serial: str) -> np.ndarray:
+        if serial not in self._K:
+            path = self.root / "calibration" / "intrinsics" / f"{serial}_{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}.yml"
+            c = _read_yaml(path)
+            try:
+                col = c["color"]
+                K = np.array([[col["fx"], 0, col["ppx"]], [0, col["fy"], col["ppy"]], [0, 0, 1]], dtype=np.float64)
+            except (KeyError, TypeError, ValueError) as e:
+                raise SampleError(f"{path}: no colour intrinsics ({e})") from None
+            self._K[serial] = K
+        return self._K[serial]
+
+    def betas(self, calib: str) -> np.ndarray:
+        if calib not in self._betas:
+            path = self.root / "calibration" / f"mano_{calib}" / "mano.yml"
+            b = np.asarray(_read_yaml(path).get("betas"), dtype=np.float64)
+            if b.shape != (10,) or not np.isfinite(b).all():
+                raise SampleError(f"{path}: betas must be 10 finite numbers")
+            self._betas[calib] = b
+        return self._betas[calib]
+
+    # --- planning -------------------------------------------------------------
+    def _split_of(self, preset: str) -> str:
+        if preset not in self.PRESETS:
+            raise UsageError(f"--split {preset}: unknown DexYCB preset (choose from {', '.join(self.PRESETS)})")
+        return self.PRESETS[preset].params.get("base", preset)
+
+    def enumerate(self, preset: str) -> dict[str, list]:
+        subj_sel, serial_sel, seq_sel = SPLITS[self._split_of(preset)]
+        cols = {c: [] for c in ("key", "object_id", "subject", "sequence", "serial", "frame", "side")}
+        self.plan_rejects = []
+        for si in subj_sel:
+            if si not in self.subject_dirs:
+                continue
+            subject = self.subject_dirs[si]
+            seqs = self.sequences(si)
+            for qi in seq_sel:
+                sequence = seqs[qi]
+                try:
+                    m = self.meta(subject, sequence)
+                except SampleError as e:
+                    self.plan_rejects.append({"key": None, "subject": subject, "sequence": sequence,
+                                              "reason": f"whole sequence skipped: {e}"})
+                    continue
+                for ci in serial_sel:
+                    serial = SERIALS[ci]
+                    prefix = f"dexycb_{subject}_{sequence}_{serial}_"
+                    n = m["num_frames"]
+                    cols["key"].extend(f"{prefix}{f:06d}" for f in range(n))
+                    cols["object_id"].extend([m["object_id"]] * n)
+                    cols["subject"].extend([subject] * n)
+                    cols["sequence"].extend([sequence] * n)
+                    cols["serial"].extend([serial] * n)
+                    cols["frame"].extend(range(n))
+                    cols["side"].extend([m["side"]] * n)
+        return cols
+
+    def filter_stages(self, preset: str) -> list[dict]:
+        self._split_of(preset)
+        stages = []
+        for name in self.PRESETS[preset].filters:
+            if name == "annotated":
+                stages.append({"name": "annotated", "params": {},
+                               "definition": "pose_m not all zero, joint_3d not all -1, grasped-object pose_y not all zero"})
+            elif name == "contact":
+                stages.append({"name": "contact",
+                               "params": {"contact_mm": self.options["contact_mm"],
+                                          "points": self.options["contact_points"]},
+                               "definition": "min distance between the hand points and the posed grasped-object "
+                                             "vertices (camera frame) <= contact_mm"})
+        return stages
+
+    def filter_rows(self, preset, rows, objects) -> list[FilterOutcome]:
+        out = []
+        thr = self.options["contact_mm"] / 1000.0
+        for row in rows:
+            try:
+                lab = self._labels(row)
+            except SampleError as e:
+                out.append(FilterOutcome(0, str(e)))
+                continue
+            j3, pose = lab["joints3d"], lab["obj_pose"]
+            if not (lab["has_hand"] and pose is not None):
+                out.append(FilterOutcome(0))
+                continue
+            if row["object_id"] not in objects:
+                out.append(FilterOutcome(1, f"object model unavailable: {objects.info.get('failed', {}).get(row['object_id'], row['object_id'])}"))
+                continue
+            d = objects.min_distance(row["object_id"], pose, j3)
+            out.append(FilterOutcome(2 if d <= thr else 1))
+        return out
+
+    def object_paths(self, object_ids) -> dict[str, Path]:
+        return {o: self.root / "models" / o / "textured_simple.obj" for o in object_ids}
+
+    # --- reading --------------------------------------------------------------
+    def _cam_dir(self, row) -> Path:
+        return self.root / row["subject"] / row["sequence"] / row["serial"]
+
+    def _labels(self, row) -> dict:
+        """Parsed and checked labels of one frame, in the schema's units."""
+        m = self.meta(row["subject"], row["sequence"])
+        path = self._cam_dir(row) / f"labels_{row['frame']:06d}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                lab = {k: z[k] for k in ("pose_y", "pose_m", "joint_3d", "joint_2d")}
+                seg = z["seg"] if "seg" in z.files else None
+        except FileNotFoundError:
+            raise SampleError(f"missing {path}") from None
+        except KeyError as e:
+            raise SampleError(f"{path}: key {e} missing") from None
+        except Exception as e:  # noqa: BLE001 - zip/npy errors of a corrupt file
+            raise SampleError(f"{path}: corrupt label file ({type(e).__name__}: {e})") from None
+        n_obj = len(m["ycb_ids"])
+        expected = {"pose_y": (n_obj, 3, 4), "pose_m": (1, 51), "joint_3d": (1, 21, 3), "joint_2d": (1, 21, 2)}
+        for k, shape in expected.items():
+            if lab[k].shape != shape:
+                raise SampleError(f"{path}: {k} has shape {lab[k].shape}, expected {shape}")
+            if not np.isfinite(lab[k]).all():
+                raise SampleError(f"{path}: {k} contains NaN/inf")
+        pose_m = lab["pose_m"][0].astype(np.float64)
+        j3 = lab["joint_3d"][0].astype(np.float64)
+        j2 = lab["joint_2d"][0].astype(np.float64)
+        has_hand = bool(np.any(pose_m != 0)) and not bool(np.all(j3 == -1))
+        has_2d = not bool(np.all(j2 == -1))
+        py = lab["pose_y"][m["grasp_ind"]].astype(np.float64)
+        pose = None if not np.any(py != 0) else geometry.rigid(py[:, :3], py[:, 3])
+        return {"pose_m": pose_m, "joints3d": j3, "joints2d": j2, "has_hand": has_hand, "has_2d": has_2d,
+                "obj_pose": pose, "seg": seg, "path": path}
+
+    def read(self, row, extras=()) -> schema.Sample:
+        m = self.meta(row["subject"], row["sequence"])
+        lab = self._labels(row)
+        cam = self._cam_dir(row)
+        img_path = cam / f"color_{row['frame']:06d}.jpg"
+        try:
+            image = img_path.read_bytes()
+        except FileNotFoundError:
+            raise SampleError(f"missing image {img_path}") from None
+        except OSError as e:
+            raise SampleError(f"unreadable image {img_path} ({e})") from None
+        arrays = {"intrinsics": self.intrinsics(row["serial"])}
+        if lab["has_hand"]:
+            pose_m = lab["pose_m"]
+            arrays.update(joints3d=lab["joints3d"], mano_pose=pose_m[:48], mano_trans=pose_m[48:51],
+                          mano_betas=self.betas(m["mano_calib"]), mano_to_cam=np.eye(4))
+        if lab["has_2d"]:
+            arrays["joints2d"] = lab["joints2d"]
+        if lab["obj_pose"] is not None:
+            arrays["obj_pose"] = lab["obj_pose"]
+        extra_bytes = {}
+        if "depth" in extras:
+            dpath = cam / f"aligned_depth_to_color_{row['frame']:06d}.png"
+            try:
+                extra_bytes["depth"] = dpath.read_bytes()
+            except OSError:
+                raise SampleError(f"missing depth {dpath}") from None
+        if "seg" in extras:
+            if lab["seg"] is None or lab["seg"].shape != (IMAGE_SIZE[1], IMAGE_SIZE[0]):
+                raise SampleError(f"{lab['path']}: seg missing or not {IMAGE_SIZE[1]}x{IMAGE_SIZE[0]}")
+            from hodata.images import encode_png
+
+            extra_bytes["seg"] = encode_png(lab["seg"].astype(np.uint8))
+        try:
+            sample = schema.make_sample(
+                key=row["key"], dataset=self.name, image=image,
+                ids={c: row[c] for c in self.id_columns}, side=m["side"], object_id=m["object_id"],
+                arrays=arrays, mano_convention="dexycb_pca45" if lab["has_hand"] else "none",
+                extras=extra_bytes, extra_meta={"ycb_ids": m["ycb_ids"], "ycb_grasp_ind": m["grasp_ind"]})
+        except SampleError as e:
+            raise SampleError(f"{img_path}: {e}") from None
+        if (sample.width, sample.height) != IMAGE_SIZE:
+            raise SampleError(f"{img_path}: image is {sample.width}x{sample.height}, intrinsics are for "
+                              f"{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}")
+        if "depth" in extras:
+            from hodata.images import probe
+
+            try:
+                probe(extra_bytes["depth"])
+            except SampleError as e:
+                raise SampleError(f"depth of {img_path}: {e}") from None
+        return sample
+
+    def manifest_extra(self, preset: str) -> dict:
+        return {"mano_betas": "per subject from calibration/mano_<mano_calib>/mano.yml",
+                "depth_units": "uint16 millimetres (aligned to colour)" }

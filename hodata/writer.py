@@ -1,0 +1,460 @@
+"""Plan, shards, index and manifest: the conversion engine shared by every dataset.
+
+A conversion is a deterministic function of (source tree, preset, options):
+
+1. **Plan** — the ordered list of samples (``source.enumerate`` then the preset's filters),
+   cached in ``_plan/`` with a fingerprint of everything that shapes the output.
+2. **Object table** — every distinct object once (``objects.npz``).
+3. **Shards** — shard ``i`` holds plan rows ``[i*N, (i+1)*N)`` and is the unit of work: it is
+   written under a temporary name, renamed atomically, and its ``_stats.json`` (written last)
+   marks it done. Resume skips done shards; anything else is rebuilt from scratch.
+4. **Finalise** — once every shard is done: ``index.parquet``, ``rejects.jsonl``,
+   ``shardindex.json`` (wids) and ``manifest.json``.
+
+Tar members have fixed mtime/uid/gid/mode and sorted names, so the same inputs give the
+same bytes whatever the worker count and however often the run was interrupted.
+Nothing here knows about any particular dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from hodata import __version__, objects as objects_mod, schema
+from hodata.errors import SampleError, UsageError
+from hodata.sources.base import Source
+
+TAR_MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed so tars are reproducible
+PLAN_DIR = "_plan"
+MANIFEST = "manifest.json"
+INDEX = "index.parquet"
+REJECTS = "rejects.jsonl"
+SHARDINDEX = "shardindex.json"
+
+
+class StrictStop(Exception):
+    """--strict: the first rejected sample ends the run."""
+
+
+@dataclass
+class ConvertOptions:
+    out: Path
+    name: str
+    shard_size: int = 1000
+    workers: int = 1
+    partition: tuple[int, int] = (0, 1)
+    resume: bool = True
+    strict: bool = False
+    dry_run: bool = False
+    extras: tuple[str, ...] = ()
+    progress: bool = True
+    surface_points: int = objects_mod.DEFAULT_SURFACE_POINTS
+
+
+def shard_name(name: str, i: int) -> str:
+    return f"{name}-{i:06d}.tar"
+
+
+def stats_name(name: str, i: int) -> str:
+    return f"{name}-{i:06d}_stats.json"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _json_bytes(obj) -> bytes:
+    return (json.dumps(obj, sort_keys=True, indent=1, allow_nan=True) + "\n").encode()
+
+
+class _HashingFile:
+    """A write-only file wrapper that hashes and counts what passes through."""
+
+    def __init__(self, f):
+        self.f = f
+        self.sha = hashlib.sha256()
+        self.size = 0
+
+    def write(self, b):
+        self.sha.update(b)
+        self.size += len(b)
+        return self.f.write(b)
+
+    def flush(self):
+        self.f.flush()
+
+
+# --- worker state (set once per process) -------------------------------------
+_W: dict = {}
+
+
+def _init_worker(source, objects_dir, counter):
+    _W["source"] = source
+    _W["objects"] = objects_mod.ObjectTable.load(objects_dir) if objects_dir else None
+    _W["counter"] = counter
+    _W["on_tick"] = None
+
+
+def _tick(n=1):
+    if _W.get("on_tick") is not None:
+        _W["on_tick"](n)
+        return
+    c = _W.get("counter")
+    if c is not None:
+        with c.get_lock():
+            c.value += n
+
+
+def _filter_chunk(args):
+    preset, rows = args
+    out = _W["source"].filter_rows(preset, rows, _W["objects"])
+    _tick(len(rows))
+    return out
+
+
+def _write_shard(args):
+    """Write shard i (runs in a worker). Returns its stats dict."""
+    import webdataset as wds
+
+    out, name, i, rows, extras, strict = args
+    source: Source = _W["source"]
+    objects = _W["objects"]
+    t0 = time.time()
+    final = out / shard_name(name, i)
+    tmp = out / f".{shard_name(name, i)}.tmp{os.getpid()}"
+    kept, rejects = [], []
+    with open(tmp, "wb") as raw:
+        hf = _HashingFile(raw)
+        tw = wds.TarWriter(hf, encoder=False, mtime=TAR_MTIME, user="hodata", group="hodata", mode=0o444)
+        for row in rows:
+            try:
+                sample = source.read(row, extras)
+                problems = schema.validate(sample, expected_extras=extras)
+                if problems:
+                    raise SampleError("; ".join(problems))
+                if sample.key != row["key"]:
+                    raise SampleError(f"source returned key {sample.key!r} for {row['key']!r}")
+                tw.write(schema.encode(sample))
+                kept.append({**{k: v for k, v in row.items() if not k.startswith("_")},
+                             **schema.summary(sample, objects)})
+            except Exception as e:  # noqa: BLE001 - one bad sample never ends the run
+                reason = str(e) if isinstance(e, SampleError) else f"unexpected {type(e).__name__}: {e}"
+                if strict:
+                    raise StrictStop(f"{row['key']}: {reason}") from None
+                rejects.append({"key": row["key"], "plan_index": row["plan_index"], "reason": reason,
+                                **{k: row[k] for k in source.id_columns}})
+            _tick()
+        tw.close()
+        raw.flush()
+        os.fsync(raw.fileno())
+    os.replace(tmp, final)
+    stats = {"shard": final.name, "index": i, "planned": len(rows), "count": len(kept), "rejected": len(rejects),
+             "sha256": hf.sha.hexdigest(), "bytes": hf.size, "duration_s": round(time.time() - t0, 3),
+             "rows": kept, "rejects": rejects}
+    _atomic_write(out / stats_name(name, i), _json_bytes(stats))
+    return {k: v for k, v in stats.items() if k not in ("rows", "rejects")}
+
+
+# --- main process ------------------------------------------------------------
+class _Runner:
+    """Runs jobs in-process (workers=1) or in a process pool, with a sample progress bar."""
+
+    def __init__(self, source, objects_dir, workers, progress):
+        self.workers = workers
+        self.progress = progress
+        self.counter = mp.get_context("fork").Value("q", 0) if workers > 1 else None
+        self.pool = None
+        self.source = source
+        self.objects_dir = objects_dir
+        if workers > 1:
+            self.pool = mp.get_context("fork").Pool(workers, initializer=_init_worker,
+                                                    initargs=(source, objects_dir, self.counter))
+        else:
+            _init_worker(source, objects_dir, None)
+
+    def run(self, fn, jobs, total, desc):
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=desc, unit="sample", disable=not self.progress, leave=False, mininterval=0.5)
+        results = []
+        try:
+            if self.pool is None:
+                _W["on_tick"] = bar.update
+                results = [fn(job) for job in jobs]
+            else:
+                with self.counter.get_lock():
+                    self.counter.value = 0
+                async_res = self.pool.map_async(fn, jobs, chunksize=1)
+                while not async_res.ready():
+                    async_res.wait(0.2)
+                    bar.update(self.counter.value - bar.n)
+                results = async_res.get()
+                bar.update(self.counter.value - bar.n)
+        finally:
+            _W["on_tick"] = None
+            bar.close()
+        return results
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.close()
+            self.pool.join()
+
+    def terminate(self):
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+
+
+def _check_out_dir(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".hodata-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {out}: not writable ({e.strerror or e})") from None
+
+
+def _clear_outputs(out: Path) -> None:
+    """Remove what a previous conversion left in ``out`` (only hodata's own files)."""
+    for p in out.iterdir():
+        n = p.name
+        if p.is_dir() and n == PLAN_DIR:
+            shutil.rmtree(p)
+        elif p.is_file() and (n.endswith(".tar") or n.endswith("_stats.json") or ".tmp" in n or n in (
+                MANIFEST, INDEX, REJECTS, SHARDINDEX, objects_mod.TABLE_FILE, objects_mod.INFO_FILE)):
+            p.unlink()
+
+
+def _arrow_table(rows: list[dict], columns: dict[str, str]) -> pa.Table:
+    arrays = {c: pa.array([r.get(c) for r in rows], type=pa.type_for_alias(t)) for c, t in columns.items()}
+    return pa.table(arrays)
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, path)
+
+
+def _plan_columns(source) -> dict[str, str]:
+    return {"key": "string", "plan_index": "int64", "source_index": "int64", "object_id": "string", **source.id_columns}
+
+
+def build_plan(source: Source, preset: str, cols: dict[str, list], runner: _Runner, objects) -> dict:
+    """The ordered, filtered plan from enumerated columns: rows, funnel and plan-stage rejects."""
+    n = len(cols["key"])
+    names = list(cols)
+    rows = [dict(zip(names, vals)) for vals in zip(*(cols[c] for c in names))] if n else []
+    for i, r in enumerate(rows):
+        r["source_index"] = i
+    funnel = [{"stage": "enumerated", "count": n}]
+    rejects = [dict(r) for r in getattr(source, "plan_rejects", [])]
+    stages = source.filter_stages(preset)
+    if stages:
+        chunk = 2000
+        jobs = [(preset, rows[s:s + chunk]) for s in range(0, n, chunk)]
+        outcomes = [o for part in runner.run(_filter_chunk, jobs, n, "filter") for o in part]
+        kept = []
+        for row, o in zip(rows, outcomes):
+            if o.reject is not None:
+                rejects.append({"key": row["key"], "source_index": row["source_index"], "reason": o.reject,
+                                **{k: row[k] for k in source.id_columns}})
+            elif o.passed == len(stages):
+                kept.append(row)
+        n_rejected = sum(o.reject is not None for o in outcomes)
+        for k, st in enumerate(stages):
+            funnel.append({"stage": st["name"], "params": st["params"], "definition": st.get("definition", ""),
+                           "count": sum(o.reject is None and o.passed > k for o in outcomes)})
+        funnel[0]["rejected_while_filtering"] = n_rejected
+        rows = kept
+    for i, r in enumerate(rows):
+        r["plan_index"] = i
+    return {"rows": rows, "funnel": funnel, "rejects": rejects, "stages": stages}
+
+
+def _fingerprint(source: Source, preset: str, opts: ConvertOptions) -> dict:
+    return {"tool_version": __version__, "schema_version": schema.SCHEMA_VERSION, "dataset": source.name,
+            "preset": preset, "root": str(source.root.resolve()), "source": source.fingerprint(),
+            "extras": sorted(opts.extras), "shard_size": opts.shard_size, "name": opts.name,
+            "surface_points": opts.surface_points}
+
+
+def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
+    """Run (or resume) one conversion into ``opts.out``; returns the summary dict."""
+    t0 = time.time()
+    out = Path(opts.out)
+    if preset not in source.PRESETS:
+        raise UsageError(f"--split {preset}: unknown {source.name} preset (choose from {', '.join(source.PRESETS)})")
+    bad = set(opts.extras) - set(source.extras_supported)
+    if bad:
+        raise UsageError(f"--with {','.join(sorted(bad))}: not available for {source.name} "
+                         f"(supported: {', '.join(source.extras_supported) or 'none'})")
+    if opts.shard_size < 1:
+        raise UsageError(f"--shard-size {opts.shard_size}: must be >= 1")
+    k, n_parts = opts.partition
+    if not (n_parts >= 1 and 0 <= k < n_parts):
+        raise UsageError(f"--partition {k}/{n_parts}: expected K/N with 0 <= K < N")
+    _check_out_dir(out)
+    fp = _fingerprint(source, preset, opts)
+    plan_dir = out / PLAN_DIR
+    plan_json = plan_dir / "plan.json"
+    if plan_json.exists():
+        old = json.loads(plan_json.read_text())
+        if old.get("fingerprint") != fp:
+            if opts.resume:
+                raise UsageError(f"--out {out}: holds a different conversion ({old.get('fingerprint', {}).get('dataset')}"
+                                 f" {old.get('fingerprint', {}).get('preset')}); use another --out or --overwrite")
+            _clear_outputs(out)
+        elif not opts.resume:
+            _clear_outputs(out)
+    elif not opts.resume:
+        _clear_outputs(out)
+    for p in out.glob(".*.tmp*"):  # leftovers of a killed run
+        p.unlink()
+
+    runner = None
+    try:
+        # The object table covers every object the candidates reference (filters need it too).
+        plan = _load_plan(plan_dir) if plan_json.exists() else None
+        cols = source.enumerate(preset) if plan is None else None
+        if not (out / objects_mod.TABLE_FILE).exists() or cols is not None:
+            ids = {o for o in (cols["object_id"] if cols is not None else [r["object_id"] for r in plan["rows"]]) if o}
+            paths = source.object_paths(ids)
+            pool = mp.get_context("fork").Pool(opts.workers) if opts.workers > 1 and len(ids) > 1 else None
+            try:
+                table = objects_mod.build(paths, n_points=opts.surface_points, source_root=source.root, pool=pool)
+            finally:
+                if pool is not None:
+                    pool.close()
+                    pool.join()
+            table.save(out)
+        runner = _Runner(source, out, opts.workers, opts.progress)
+        if plan is None:
+            # Filters use the table as saved (float32), exactly as every later reader sees it.
+            plan = build_plan(source, preset, cols, runner, objects_mod.ObjectTable.load(out))
+            _save_plan(plan_dir, plan, fp, source)
+        rows = plan["rows"]
+        n_shards = math.ceil(len(rows) / opts.shard_size)
+        if opts.dry_run:
+            _finalise(out, source, preset, opts, plan, n_shards, dry_run=True)
+            return _summary(out, source, preset, plan, n_shards, t0, dry_run=True)
+
+        mine = [i for i in range(n_shards) if i % n_parts == k]
+        todo = [i for i in mine if not (opts.resume and (out / stats_name(opts.name, i)).exists())]
+        jobs = [(out, opts.name, i, rows[i * opts.shard_size:(i + 1) * opts.shard_size], tuple(sorted(opts.extras)),
+                 opts.strict) for i in todo]
+        total = sum(len(j[3]) for j in jobs)
+        try:
+            runner.run(_write_shard, jobs, total, f"{source.name} {preset}")
+        except StrictStop as e:
+            runner.terminate()
+            runner = None
+            for p in out.glob(".*.tmp*"):
+                p.unlink()
+            raise
+        runner.close()
+        runner = None
+        done = [i for i in range(n_shards) if (out / stats_name(opts.name, i)).exists()]
+        if len(done) < n_shards:
+            return {"complete": False, "shards_done": len(done), "shards": n_shards, "out": str(out),
+                    "line": f"{source.name} {preset}: partition {k}/{n_parts} done; {len(done)} of {n_shards} shards "
+                            "complete — index and manifest are written when all shards are"}
+        _finalise(out, source, preset, opts, plan, n_shards, dry_run=False)
+        return _summary(out, source, preset, plan, n_shards, t0, dry_run=False)
+    finally:
+        if runner is not None:
+            runner.terminate()
+
+
+def _save_plan(plan_dir: Path, plan: dict, fp: dict, source) -> None:
+    plan_dir.mkdir(exist_ok=True)
+    _write_parquet(_arrow_table(plan["rows"], _plan_columns(source) | {"side": "string"}), plan_dir / "plan.parquet")
+    _atomic_write(plan_dir / "plan.json", _json_bytes({"fingerprint": fp, "funnel": plan["funnel"],
+                                                         "rejects": plan["rejects"], "stages": plan["stages"]}))
+
+
+def _load_plan(plan_dir: Path) -> dict:
+    meta = json.loads((plan_dir / "plan.json").read_text())
+    rows = pq.read_table(plan_dir / "plan.parquet").to_pylist()
+    return {"rows": rows, "funnel": meta["funnel"], "rejects": meta["rejects"], "stages": meta["stages"]}
+
+
+def _finalise(out: Path, source: Source, preset: str, opts: ConvertOptions, plan: dict, n_shards: int,
+              dry_run: bool) -> None:
+    rows = plan["rows"]
+    id_cols = _plan_columns(source)
+    if dry_run:
+        index_rows = [{**r, "shard": shard_name(opts.name, r["plan_index"] // opts.shard_size)} for r in rows]
+        _write_parquet(_arrow_table(index_rows, {**id_cols, "shard": "string", "side": "string"}), out / INDEX)
+        shards, rejects = [], list(plan["rejects"])
+    else:
+        index_rows, shards, rejects = [], [], list(plan["rejects"])
+        for i in range(n_shards):
+            st = json.loads((out / stats_name(opts.name, i)).read_text())
+            for r in st["rows"]:
+                r["shard"] = st["shard"]
+            index_rows.extend(st["rows"])
+            rejects.extend(st["rejects"])
+            shards.append({"name": st["shard"], "sha256": st["sha256"], "bytes": st["bytes"], "samples": st["count"],
+                           "planned": st["planned"]})
+        cols = {**id_cols, "shard": "string", **schema.SUMMARY_COLUMNS}
+        _write_parquet(_arrow_table(index_rows, cols), out / INDEX)
+        _atomic_write(out / SHARDINDEX, _json_bytes({
+            "__kind__": "wids-shard-index-v1", "wids_version": 1, "name": opts.name,
+            "shardlist": [{"url": s["name"], "nsamples": s["samples"], "filesize": s["bytes"], "sha256": s["sha256"]}
+                          for s in shards]}))
+    _atomic_write(out / REJECTS, b"".join(schema.dumps_json(r) + b"\n" for r in rejects))
+    funnel = plan["funnel"]
+    counts = {"enumerated": funnel[0]["count"], "after_filters": len(rows),
+              "rejected": len(rejects), "written": 0 if dry_run else len(index_rows)}
+    tinfo = json.loads((out / objects_mod.INFO_FILE).read_text()) if (out / objects_mod.INFO_FILE).exists() else {}
+    manifest = {
+        "tool": "hodata", "tool_version": __version__, "schema_version": schema.SCHEMA_VERSION,
+        "dataset": source.name, "preset": preset, "preset_description": source.PRESETS[preset].description,
+        "official_size": source.PRESETS[preset].official_size, "name": opts.name,
+        "source_root": str(source.root.resolve()), "licence": source.licence, "dry_run": dry_run,
+        "options": source.fingerprint(), "extras": sorted(opts.extras),
+        "conventions": {"camera": "OpenCV (x right, y down, z forward)", "units": "metres; pixels for 2D and K",
+                        "joints": "21, standard order (0 wrist; 1-4 thumb; 5-8 index; 9-12 middle; 13-16 ring; 17-20 little)",
+                        "missing": "NaN arrays; flags in meta.json"},
+        "fields": {f.name: {"shape": list(f.shape), "dtype": "float32", "unit": f.unit, "description": f.description}
+                   for f in schema.ARRAY_FIELDS},
+        "filters": funnel, "counts": counts, "warnings": source.warnings,
+        "objects": {"file": objects_mod.TABLE_FILE, "count": len(tinfo.get("objects", {})),
+                    "surface_points": tinfo.get("surface_points"), "failed": tinfo.get("failed", {})},
+        "shard_size": opts.shard_size, "num_shards": len(shards), "shards": shards,
+        **source.manifest_extra(preset),
+    }
+    _atomic_write(out / MANIFEST, _json_bytes(manifest))
+
+
+def _summary(out, source, preset, plan, n_shards, t0, dry_run) -> dict:
+    m = json.loads((out / MANIFEST).read_text())
+    c = m["counts"]
+    dt = time.time() - t0
+    filtered = c["enumerated"] - c["after_filters"] - (plan["funnel"][0].get("rejected_while_filtering", 0))
+    if dry_run:
+        line = (f"{source.name} {preset}: plan of {c['after_filters']} samples in {n_shards} shards "
+                f"({c['enumerated']} enumerated, {filtered} filtered out, {c['rejected']} rejected) -> {out}/{INDEX}")
+    else:
+        line = (f"{source.name} {preset}: {c['written']} samples in {m['num_shards']} shards, {c['rejected']} rejected, "
+                f"{filtered} filtered out -> {out} ({dt:.1f} s)")
+    return {"complete": True, "line": line, "counts": c, "out": str(out), "seconds": dt}
