@@ -288,14 +288,15 @@ class DexYCB(Source):
     def _cam_dir(self, row) -> Path:
         return self.root / row["subject"] / row["sequence"] / row["serial"]
 
-    def _labels(self, row) -> dict:
-        """Parsed and checked labels of one frame, in the schema's units."""
+    def _labels(self, row, with_seg: bool = False) -> dict:
+        """Parsed and checked labels of one frame, in the schema's units (``seg`` only on request:
+        decompressing it costs more than everything else in the file)."""
         m = self.meta(row["subject"], row["sequence"])
         path = self._cam_dir(row) / f"labels_{row['frame']:06d}.npz"
         try:
             with np.load(path, allow_pickle=False) as z:
                 lab = {k: z[k] for k in ("pose_y", "pose_m", "joint_3d", "joint_2d")}
-                seg = z["seg"] if "seg" in z.files else None
+                seg = (z["seg"] if "seg" in z.files else None) if with_seg else None
         except FileNotFoundError:
             raise SampleError(f"missing {path}") from None
         except KeyError as e:
@@ -321,7 +322,7 @@ class DexYCB(Source):
 
     def read(self, row, extras=()) -> schema.Sample:
         m = self.meta(row["subject"], row["sequence"])
-        lab = self._labels(row)
+        lab = self._labels(row, with_seg="seg" in extras)
         cam = self._cam_dir(row)
         img_path = cam / f"color_{row['frame']:06d}.jpg"
         try:

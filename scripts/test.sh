@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Sets up .venv (if needed) and runs the test suite. torch is pinned to the local CPU build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 -m venv .venv
+. .venv/bin/activate
+python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+python -m pip install -q -e '.[test]'
+python -m pytest -q "$@"

@@ -1,0 +1,44 @@
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hodata.fixtures import dexycb as gen_dexycb
+
+# Designed hand-object distances (mm), cycled over (sequence, frame) scenes of the small tree.
+DISTANCES_MM = (9.9, 10.1, 3.0, 25.0)
+
+
+@pytest.fixture(scope="session")
+def dex_tree(tmp_path_factory) -> Path:
+    """Subject 01 with its 100 real sequences, 8 cameras, 1 frame each (800 images)."""
+    root = tmp_path_factory.mktemp("dexycb") / "DexYCB"
+    gen_dexycb.generate(root, subjects=(0,), frames_per_sequence=1, distances_mm=DISTANCES_MM,
+                        p_no_hand=0.06, p_no_object=0.06, seed=1)
+    return root
+
+
+@pytest.fixture(scope="session")
+def meta_tree(tmp_path_factory) -> Path:
+    """All 10 subjects x 100 sequences with the real frame counts; meta.yml only (no frames)."""
+    root = tmp_path_factory.mktemp("dexycb_meta") / "DexYCB"
+    gen_dexycb.generate(root, subjects=range(10), frames_per_sequence=None, meta_only=True)
+    return root
+
+
+@pytest.fixture()
+def dex_copy(dex_tree, tmp_path) -> Path:
+    """A private copy of the small tree that a test may damage."""
+    dst = tmp_path / "DexYCB"
+    shutil.copytree(dex_tree, dst)
+    return dst
+
+
+def run_hodata(*args, check=None):
+    """Run the real command line in a subprocess; returns CompletedProcess."""
+    p = subprocess.run([sys.executable, "-m", "hodata", *map(str, args)], capture_output=True, text=True)
+    if check is not None:
+        assert p.returncode == check, f"exit {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}"
+    return p

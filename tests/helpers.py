@@ -1,0 +1,41 @@
+"""Independent readers used by the tests (deliberately not hodata's code)."""
+
+import io
+import json
+import tarfile
+from pathlib import Path
+
+import numpy as np
+
+
+def read_obj_vertices(path: Path) -> np.ndarray:
+    """Parse the 'v x y z' lines of an OBJ file."""
+    rows = [line.split()[1:4] for line in Path(path).read_text().splitlines() if line.startswith("v ")]
+    return np.array(rows, dtype=np.float64)
+
+
+def tar_samples(path: Path) -> list[tuple[str, dict]]:
+    """Samples of a shard as (key, {suffix: bytes}), grouped by the part before the first dot."""
+    out = []
+    with tarfile.open(path) as tf:
+        for m in tf.getmembers():
+            key, _, suffix = m.name.partition(".")
+            data = tf.extractfile(m).read()
+            if not out or out[-1][0] != key:
+                out.append((key, {}))
+            out[-1][1][suffix] = data
+    return out
+
+
+def npy(data: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+def manifest(out: Path) -> dict:
+    return json.loads((Path(out) / "manifest.json").read_text())
+
+
+def shard_hashes(out: Path) -> dict:
+    import hashlib
+
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(Path(out).glob("*.tar"))}
