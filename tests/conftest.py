@@ -42,3 +42,11 @@ def run_hodata(*args, check=None):
     if check is not None:
         assert p.returncode == check, f"exit {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}"
     return p
+
+
+def one_line_error(p) -> str:
+    """The single 'hodata: error: ...' line of a failed run (warnings may precede it; no traceback)."""
+    assert "Traceback" not in p.stderr, p.stderr
+    errors = [line for line in p.stderr.splitlines() if line.startswith("hodata: error:")]
+    assert len(errors) == 1, p.stderr
+    return errors[0]
