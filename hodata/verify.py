@@ -17,7 +17,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from hodata import images, schema
-from hodata.errors import SampleError
+from hodata.errors import SampleError, UsageError
 from hodata.writer import INDEX, MANIFEST
 
 
@@ -71,6 +71,8 @@ def iter_tar_samples(path: Path):
 
 def verify(out: Path, decode_images: bool = True) -> Report:
     out = Path(out)
+    if not out.is_dir():
+        raise UsageError(f"{out}: not a directory")
     rep = Report(out)
     mpath = out / MANIFEST
     if not mpath.is_file():

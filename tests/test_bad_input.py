@@ -1,0 +1,131 @@
+"""Bad input: bad samples are rejected with their reason and the run goes on; bad arguments exit 2."""
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from conftest import one_line_error, run_hodata
+
+SUBJ = "20200709-subject-01"
+SEQ = "20200709_142123"  # sequence index 4: in s0-val
+SERIALS = ["836212060125", "839512060362", "840412060917", "841412060263",
+           "932122060857", "932122060861", "932122061900", "932122062010"]
+
+
+def _cam(root, serial):
+    return root / SUBJ / SEQ / serial
+
+
+def _replace(path, data: bytes):
+    path.unlink()
+    path.write_bytes(data)
+
+
+def _damage(root):
+    """One kind of damage per camera of one sequence; returns serial -> expected words in the reason."""
+    c = {s: _cam(root, s) for s in SERIALS}
+    (c[SERIALS[0]] / "color_000000.jpg").unlink()
+    jpg = (c[SERIALS[1]] / "color_000000.jpg").read_bytes()
+    _replace(c[SERIALS[1]] / "color_000000.jpg", jpg[: len(jpg) // 2])
+    lab = (c[SERIALS[2]] / "labels_000000.npz").read_bytes()
+    _replace(c[SERIALS[2]] / "labels_000000.npz", lab[: len(lab) // 3])
+    z = dict(np.load(c[SERIALS[3]] / "labels_000000.npz"))
+    z["joint_3d"] = z["joint_3d"][:, :20]
+    (c[SERIALS[3]] / "labels_000000.npz").unlink()
+    np.savez_compressed(c[SERIALS[3]] / "labels_000000.npz", **z)
+    z = dict(np.load(c[SERIALS[4]] / "labels_000000.npz"))
+    z["joint_3d"][0, 3, 1] = np.nan
+    (c[SERIALS[4]] / "labels_000000.npz").unlink()
+    np.savez_compressed(c[SERIALS[4]] / "labels_000000.npz", **z)
+    _replace(c[SERIALS[5]] / "color_000000.jpg", b"")
+    _replace(c[SERIALS[6]] / "color_000000.jpg", b"not an image at all")
+    return {SERIALS[0]: "missing image", SERIALS[1]: "truncated", SERIALS[2]: "corrupt label",
+            SERIALS[3]: "shape", SERIALS[4]: "NaN", SERIALS[5]: "empty", SERIALS[6]: "neither JPEG nor PNG"}
+
+
+def test_bad_samples_are_rejected_and_the_run_finishes(dex_copy, tmp_path):
+    expected = _damage(dex_copy)
+    out = tmp_path / "out"
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out", out,
+                   "--workers", "2", "--no-progress", check=0)
+    assert "7 rejected" in p.stdout
+    rejects = [json.loads(line) for line in (out / "rejects.jsonl").read_text().splitlines()]
+    assert len(rejects) == 7
+    by_serial = {r["serial"]: r["reason"] for r in rejects}
+    for serial, words in expected.items():
+        assert words in by_serial[serial], (serial, by_serial[serial])
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["counts"]["rejected"] == 7 and m["counts"]["written"] == 160 - 7
+    keys = set(pq.read_table(out / "index.parquet", columns=["key"]).column("key").to_pylist())
+    assert not any(f"{SEQ}_{s}_" in k for s in expected for k in keys)
+    assert any(f"{SEQ}_{SERIALS[7]}_" in k for k in keys)  # the undamaged camera survives
+    run_hodata("verify", out, check=0)
+
+
+def test_strict_stops_at_the_first_bad_sample(dex_copy, tmp_path):
+    _damage(dex_copy)
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out", tmp_path,
+                   "--strict", "--workers", "1", "--no-progress", check=1)
+    assert "--strict" in p.stderr and "missing image" in p.stderr
+    assert not (tmp_path / "manifest.json").exists()
+
+
+def test_broken_meta_yml_skips_the_sequence_with_a_reason(dex_copy, tmp_path):
+    (dex_copy / SUBJ / SEQ / "meta.yml").write_text("serials: [unclosed\n")
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out", tmp_path,
+               "--no-progress", check=0)
+    rejects = [json.loads(line) for line in (tmp_path / "rejects.jsonl").read_text().splitlines()]
+    assert len(rejects) == 1 and rejects[0]["sequence"] == SEQ and "meta.yml" in rejects[0]["reason"]
+    assert json.loads((tmp_path / "manifest.json").read_text())["counts"]["written"] == 152
+
+
+def test_missing_object_model_rejects_its_samples(dex_copy, tmp_path):
+    shutil.rmtree(dex_copy / "models" / "002_master_chef_can")
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "minus-val", "--out", tmp_path,
+               "--no-progress", check=0)
+    rejects = [json.loads(line) for line in (tmp_path / "rejects.jsonl").read_text().splitlines()]
+    assert rejects and all("002_master_chef_can" in r["reason"] for r in rejects)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert "002_master_chef_can" in m["objects"]["failed"]
+
+
+def test_wrong_root_is_a_one_line_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    for root, words in ((tmp_path / "nope", "not a directory"), (tmp_path / "empty", "not a DexYCB tree")):
+        p = run_hodata("convert", "--dataset", "dexycb", "--root", root, "--split", "s0-train", "--out",
+                       tmp_path / "o", check=2)
+        line = one_line_error(p)
+        assert words in line and str(root) in line
+
+
+def test_unknown_preset_and_bad_arguments(dex_tree, tmp_path):
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s9-train", "--out", tmp_path,
+                   check=2)
+    assert "s9-train" in one_line_error(p)
+    p = run_hodata("convert", "--dataset", "nosuch", "--root", dex_tree, "--split", "s0-train", "--out", tmp_path,
+                   check=2)
+    assert "nosuch" in one_line_error(p)
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", tmp_path,
+                   "--partition", "3/2", check=2)
+    assert "--partition" in one_line_error(p)
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", tmp_path,
+                   "--with", "normals", check=2)
+    assert "normals" in one_line_error(p)
+
+
+def test_unwritable_out_is_a_one_line_error(dex_tree, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out",
+                   blocker / "sub", check=2)
+    line = one_line_error(p)
+    assert "not writable" in line and str(blocker / "sub") in line
+
+
+def test_incomplete_subject_is_a_one_line_error(dex_copy, tmp_path):
+    shutil.rmtree(dex_copy / SUBJ / SEQ)
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out", tmp_path,
+                   check=2)
+    assert "expected 100 sequence folders" in one_line_error(p)
