@@ -17,13 +17,12 @@ version of this schema is ``data_cards/schema.md``.
 
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from hodata import conventions, geometry, images
+from hodata import conventions, geometry, images, npio
 from hodata.errors import SampleError
 
 SCHEMA_VERSION = 1
@@ -195,12 +194,6 @@ def validate(s: Sample, expected_extras: tuple[str, ...] | None = None) -> list[
     return p
 
 
-def _npy(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(a), version=(1, 0), allow_pickle=False)
-    return buf.getvalue()
-
-
 def dumps_json(obj) -> bytes:
     """Canonical JSON bytes: sorted keys, no whitespace variation, no NaN."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode("utf-8")
@@ -210,7 +203,7 @@ def encode(s: Sample) -> dict[str, bytes]:
     """Tar members of a sample (field name -> bytes), plus ``__key__``."""
     out = {"__key__": s.key, f"rgb.{s.image_format}": s.image, "meta.json": dumps_json(s.meta())}
     for name in ARRAY_SHAPES:
-        out[f"{name}.npy"] = _npy(s.arrays[name])
+        out[f"{name}.npy"] = npio.npy_bytes(s.arrays[name])
     for extra, data in s.extras.items():
         out[EXTRAS[extra]] = data
     return out
@@ -234,7 +227,7 @@ def decode(fields: dict[str, bytes]) -> Sample:
         if data is None:
             raise SampleError(f"{name}.npy missing")
         try:
-            arrays[name] = np.load(io.BytesIO(data), allow_pickle=False)
+            arrays[name] = npio.npy_load(data)
         except Exception as e:  # noqa: BLE001 - any decoding failure is a bad sample
             raise SampleError(f"{name}.npy does not decode ({e})") from None
     extras = {k: fields[v] for k, v in EXTRAS.items() if v in fields}

@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 from hodata import __version__, objects as objects_mod, schema
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import Source
+from hodata.tario import ShardTarWriter
 
 TAR_MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed so tars are reproducible
 PLAN_DIR = "_plan"
@@ -130,8 +131,6 @@ def _filter_chunk(args):
 
 def _write_shard(args):
     """Write shard i (runs in a worker). Returns its stats dict."""
-    import webdataset as wds
-
     out, name, i, rows, extras, strict = args
     source: Source = _W["source"]
     objects = _W["objects"]
@@ -141,16 +140,16 @@ def _write_shard(args):
     kept, rejects = [], []
     with open(tmp, "wb") as raw:
         hf = _HashingFile(raw)
-        tw = wds.TarWriter(hf, encoder=False, mtime=TAR_MTIME, user="hodata", group="hodata", mode=0o444)
+        tw = ShardTarWriter(hf, mtime=TAR_MTIME)
         for row in rows:
             try:
-                sample = source.read(row, extras)
-                problems = schema.validate(sample, expected_extras=extras)
-                if problems:
-                    raise SampleError("; ".join(problems))
+                sample = source.read(row, extras)  # make_sample has validated it against the schema
+                if set(sample.extras) != set(extras):
+                    raise SampleError(f"extras {sorted(sample.extras)} != requested {sorted(extras)}")
                 if sample.key != row["key"]:
                     raise SampleError(f"source returned key {sample.key!r} for {row['key']!r}")
-                tw.write(schema.encode(sample))
+                fields = schema.encode(sample)
+                tw.write_sample(fields.pop("__key__"), fields)
                 kept.append({**{k: v for k, v in row.items() if not k.startswith("_")},
                              **schema.summary(sample, objects)})
             except Exception as e:  # noqa: BLE001 - one bad sample never ends the run

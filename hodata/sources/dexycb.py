@@ -16,6 +16,7 @@ import numpy as np
 import yaml
 
 from hodata import geometry, schema
+from hodata.npio import read_npz
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import FilterOutcome, Preset, Source
 
@@ -294,9 +295,8 @@ class DexYCB(Source):
         m = self.meta(row["subject"], row["sequence"])
         path = self._cam_dir(row) / f"labels_{row['frame']:06d}.npz"
         try:
-            with np.load(path, allow_pickle=False) as z:
-                lab = {k: z[k] for k in ("pose_y", "pose_m", "joint_3d", "joint_2d")}
-                seg = (z["seg"] if "seg" in z.files else None) if with_seg else None
+            lab = read_npz(path, ("pose_y", "pose_m", "joint_3d", "joint_2d") + (("seg",) if with_seg else ()))
+            seg = lab.pop("seg", None)
         except FileNotFoundError:
             raise SampleError(f"missing {path}") from None
         except KeyError as e:

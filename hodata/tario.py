@@ -1,0 +1,67 @@
+"""A minimal, byte-reproducible tar writer for shards.
+
+Python's ``tarfile`` (which webdataset's TarWriter drives) builds each header through
+several layers of generic code; at 12 members per sample that was a third of the
+conversion time. Shard members are plain regular files with fixed metadata, so the
+POSIX ustar header is built here directly. Names longer than ustar allows fall back to
+``tarfile``'s own PAX header. Readers (tarfile, GNU tar, webdataset, wids) see ordinary tars.
+"""
+
+from __future__ import annotations
+
+import tarfile
+
+BLOCK = 512
+RECORD = 20 * BLOCK  # tarfile pads the archive to whole records; so do we
+
+
+def _octal(value: int, width: int) -> bytes:
+    return b"%0*o\0" % (width - 1, value)
+
+
+class ShardTarWriter:
+    """Write regular-file members with fixed mtime/uid/gid/owner names/mode."""
+
+    def __init__(self, fileobj, mtime: int, mode: int = 0o444, user: str = "hodata", group: str = "hodata"):
+        self.f = fileobj
+        self.mtime, self.mode, self.user, self.group = mtime, mode, user, group
+        self.offset = 0
+        # Everything but name, size and checksum is the same for every member.
+        self._mode = _octal(mode, 8)
+        self._ids = _octal(0, 8) * 2
+        self._mtime = _octal(mtime, 12)
+        self._tail = (b"0" + b"\0" * 100 + b"ustar\x0000" + user.encode().ljust(32, b"\0")
+                      + group.encode().ljust(32, b"\0") + b"\0" * 16)  # no device numbers, as tarfile
+
+    def _header(self, name: str, size: int) -> bytes:
+        raw = name.encode("utf-8")
+        if len(raw) > 100 or size >= 8 ** 11:
+            ti = tarfile.TarInfo(name)
+            ti.size, ti.mtime, ti.mode = size, self.mtime, self.mode
+            ti.uname, ti.gname = self.user, self.group
+            return ti.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape")
+        head = raw.ljust(100, b"\0") + self._mode + self._ids + _octal(size, 12) + self._mtime
+        block = head + b"        " + self._tail
+        block = block.ljust(BLOCK, b"\0")
+        chksum = b"%06o\0 " % sum(block)
+        return block[:148] + chksum + block[156:]
+
+    def add(self, name: str, data: bytes) -> None:
+        header = self._header(name, len(data))
+        pad = -len(data) % BLOCK
+        self.f.write(header)
+        self.f.write(data)
+        if pad:
+            self.f.write(b"\0" * pad)
+        self.offset += len(header) + len(data) + pad
+
+    def write_sample(self, key: str, fields: dict[str, bytes]) -> None:
+        """Members ``<key>.<field>`` in sorted field order (as webdataset's TarWriter)."""
+        for field in sorted(fields):
+            self.add(f"{key}.{field}", fields[field])
+
+    def close(self) -> None:
+        end = 2 * BLOCK
+        end += -(self.offset + end) % RECORD
+        self.f.write(b"\0" * end)
+        self.offset += end
