@@ -3,15 +3,18 @@
     python benchmarks/bench_convert.py [--frames 7] [--workers 2] [--work DIR]
 
 Generates a DexYCB tree (subject 01: 100 sequences x 8 cameras x F frames, 640x480 JPEGs;
-the default F = 7 gives 5,600 samples: s0-train 4,480 + s0-val 1,120), then, in one run:
+the default F = 7 gives 5,600 samples: s0-train 4,480 + s0-val 1,120), then, in one run and on
+the same files:
 
-* baseline: ``tar cf`` of exactly the files the conversion reads (colour JPEG + labels npz
-  of every planned sample), timed;
-* hodata: ``hodata convert --split s0-train`` plus ``s0-val`` in passthrough mode, timed, with
-  the peak resident memory of the converter and its workers (``ru_maxrss`` of children).
+* baseline: ``tar cf`` of exactly the files the conversion reads (colour JPEG + labels npz of
+  every sample);
+* hodata: ``convert`` of s0-train and s0-val in passthrough mode (end to end: planning, object
+  table, shards, index, manifest), and the shard phase alone.
 
-Prints samples/s for both, their ratio, and peak memory; run with two sizes to see that peak
-memory does not grow with the dataset (``--frames 3`` vs ``--frames 7``).
+Both are timed twice: with the inputs in the page cache ("warm") and after evicting them with
+``posix_fadvise(DONTNEED)`` ("cold", the realistic case for a dataset larger than RAM).
+Peak memory: maximum resident set of the converter process and of its largest worker; run
+with two sizes (``--frames 3`` vs ``--frames 7``) to see that it does not grow with the data.
 """
 
 from __future__ import annotations
@@ -21,19 +24,30 @@ import os
 import resource
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 
+def evict(paths) -> None:
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=7, help="frames per sequence (x800 images)")
+    ap.add_argument("--frames", type=int, default=7, help="frames per sequence (x800 samples)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--shard-size", type=int, default=200)
     ap.add_argument("--work", type=Path, default=None, help="working directory (default: a temporary one)")
-    ap.add_argument("--repeat", type=int, default=2, help="timed repetitions (best is reported)")
     a = ap.parse_args()
+    from hodata.sources.dexycb import DexYCB
+    from hodata.writer import ConvertOptions, convert
+
     work = a.work or Path(tempfile.mkdtemp(prefix="hodata-bench-"))
     tree = work / f"DexYCB-f{a.frames}"
     if not (tree / "calibration").exists():
@@ -42,15 +56,17 @@ def main() -> int:
         t = time.time()
         dexycb.generate(tree, subjects=(0,), frames_per_sequence=a.frames, with_depth=False, seed=0)
         print(f"generated {tree} in {time.time() - t:.1f} s")
-    # The files a conversion of the whole subject reads (s0-train + s0-val cover all 100 sequences).
     files = sorted(str(p.relative_to(tree)) for p in tree.glob("*/*/*/color_*.jpg"))
     files += sorted(str(p.relative_to(tree)) for p in tree.glob("*/*/*/labels_*.npz"))
-    n_samples = len(files) // 2
+    abs_files = [tree / f for f in files]
+    n = len(files) // 2
     list_file = work / "files.txt"
     list_file.write_text("\n".join(files) + "\n")
-    in_bytes = sum((tree / f).stat().st_size for f in files)
+    in_mb = sum(p.stat().st_size for p in abs_files) / 1e6
 
-    def run_tar():
+    def run_tar(cold):
+        if cold:
+            evict(abs_files)
         dst = work / "baseline.tar"
         t = time.perf_counter()
         subprocess.run(["tar", "cf", str(dst), "-C", str(tree), "-T", str(list_file)], check=True)
@@ -58,28 +74,34 @@ def main() -> int:
         dst.unlink()
         return dt
 
-    def run_hodata():
+    def run_hodata(cold):
+        if cold:
+            evict(abs_files)
         t = time.perf_counter()
+        shard_s = 0.0
         for split in ("s0-train", "s0-val"):
             out = work / f"out-{split}"
             shutil.rmtree(out, ignore_errors=True)
-            subprocess.run([sys.executable, "-m", "hodata", "convert", "--dataset", "dexycb", "--root", str(tree),
-                            "--split", split, "--out", str(out), "--workers", str(a.workers), "--no-progress"],
-                           check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        return time.perf_counter() - t
+            # 200-sample shards: with the default 1000 this small tree has 5 + 2 shards, and the
+            # second worker idles for a third of the run (at real scale there are hundreds).
+            s = convert(DexYCB(tree), split, ConvertOptions(out=out, name=f"dexycb-{split}", workers=a.workers,
+                                                           shard_size=a.shard_size, progress=False))
+            shard_s += s["timings"]["shards_s"]
+        return time.perf_counter() - t, shard_s
 
-    run_tar()  # warm the page cache for both contenders alike
-    t_tar = min(run_tar() for _ in range(a.repeat))
-    t_hod = min(run_hodata() for _ in range(a.repeat))
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    out_bytes = sum(p.stat().st_size for s in ("s0-train", "s0-val") for p in (work / f"out-{s}").glob("*.tar"))
-    print(f"input: {n_samples} samples ({len(files)} files, {in_bytes / 1e6:.1f} MB), workers={a.workers}, "
-          f"cores={os.cpu_count()}")
-    print(f"tar cf       : {n_samples / t_tar:9.0f} samples/s  ({t_tar:.2f} s)")
-    print(f"hodata       : {n_samples / t_hod:9.0f} samples/s  ({t_hod:.2f} s, incl. planning, object table, "
-          f"index and manifest; shards {out_bytes / 1e6:.1f} MB)")
-    print(f"ratio hodata/tar: {t_tar / t_hod:.2f}  (target >= 0.5)")
-    print(f"peak RSS of the largest converter process: {peak_mb:.0f} MB")
+    run_tar(False)  # warm the cache for both alike
+    print(f"input: {n} samples ({len(files)} files, {in_mb:.1f} MB), workers={a.workers}, cores={os.cpu_count()}")
+    for cold in (False, True):
+        t_tar = run_tar(cold)
+        t_hod, t_shards = run_hodata(cold)
+        label = "cold" if cold else "warm"
+        print(f"[{label}] tar cf            : {n / t_tar:8.0f} samples/s ({t_tar:.2f} s)")
+        print(f"[{label}] hodata end to end : {n / t_hod:8.0f} samples/s ({t_hod:.2f} s)   ratio {t_tar / t_hod:.2f}")
+        print(f"[{label}] hodata shard phase: {n / t_shards:8.0f} samples/s ({t_shards:.2f} s)   ratio {t_tar / t_shards:.2f}"
+              "  (target >= 0.5)")
+    self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"peak RSS: converter process {self_mb:.0f} MB, largest worker {child_mb:.0f} MB")
     if a.work is None:
         shutil.rmtree(work, ignore_errors=True)
     return 0

@@ -95,7 +95,11 @@ class Sample:
 
     @property
     def flags(self) -> dict[str, bool]:
-        return flags_of(self.arrays)
+        # Computed once: the arrays of a built sample are not modified afterwards.
+        f = self.__dict__.get("_flags")
+        if f is None:
+            f = self.__dict__["_flags"] = flags_of(self.arrays)
+        return dict(f)
 
     def meta(self) -> dict:
         return {

@@ -46,19 +46,27 @@ class ShardTarWriter:
         chksum = b"%06o\0 " % sum(block)
         return block[:148] + chksum + block[156:]
 
-    def add(self, name: str, data: bytes) -> None:
-        header = self._header(name, len(data))
+    def _member(self, name: str, data: bytes) -> list[bytes]:
+        parts = [self._header(name, len(data)), data]
         pad = -len(data) % BLOCK
-        self.f.write(header)
-        self.f.write(data)
         if pad:
-            self.f.write(b"\0" * pad)
-        self.offset += len(header) + len(data) + pad
+            parts.append(b"\0" * pad)
+        return parts
+
+    def _write(self, parts: list[bytes]) -> None:
+        buf = b"".join(parts)  # one write (and one hash update) per sample
+        self.f.write(buf)
+        self.offset += len(buf)
+
+    def add(self, name: str, data: bytes) -> None:
+        self._write(self._member(name, data))
 
     def write_sample(self, key: str, fields: dict[str, bytes]) -> None:
         """Members ``<key>.<field>`` in sorted field order (as webdataset's TarWriter)."""
+        parts = []
         for field in sorted(fields):
-            self.add(f"{key}.{field}", fields[field])
+            parts += self._member(f"{key}.{field}", fields[field])
+        self._write(parts)
 
     def close(self) -> None:
         end = 2 * BLOCK

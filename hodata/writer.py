@@ -28,6 +28,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -166,7 +167,8 @@ def _write_shard(args):
     stats = {"shard": final.name, "index": i, "planned": len(rows), "count": len(kept), "rejected": len(rejects),
              "sha256": hf.sha.hexdigest(), "bytes": hf.size, "duration_s": round(time.time() - t0, 3),
              "rows": kept, "rejects": rejects}
-    _atomic_write(out / stats_name(name, i), _json_bytes(stats))
+    # Compact JSON: the C encoder (indent would fall back to the slow Python one).
+    _atomic_write(out / stats_name(name, i), json.dumps(stats, sort_keys=True, separators=(",", ":")).encode())
     return {k: v for k, v in stats.items() if k not in ("rows", "rejects")}
 
 
@@ -188,6 +190,7 @@ class _Runner:
             _init_worker(source, objects_dir, None)
 
     def run(self, fn, jobs, total, desc):
+        """Results of ``fn`` over ``jobs`` (an iterable, consumed lazily), in job order."""
         from tqdm import tqdm
 
         bar = tqdm(total=total, desc=desc, unit="sample", disable=not self.progress, leave=False, mininterval=0.5)
@@ -199,11 +202,15 @@ class _Runner:
             else:
                 with self.counter.get_lock():
                     self.counter.value = 0
-                async_res = self.pool.map_async(fn, jobs, chunksize=1)
-                while not async_res.ready():
-                    async_res.wait(0.2)
+                it = self.pool.imap(fn, jobs, chunksize=1)
+                while True:
+                    try:
+                        results.append(it.next(timeout=0.2))
+                    except mp.TimeoutError:
+                        pass
+                    except StopIteration:
+                        break
                     bar.update(self.counter.value - bar.n)
-                results = async_res.get()
                 bar.update(self.counter.value - bar.n)
         finally:
             _W["on_tick"] = None
@@ -253,40 +260,48 @@ def _write_parquet(table: pa.Table, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _plan_columns(source) -> dict[str, str]:
-    return {"key": "string", "plan_index": "int64", "source_index": "int64", "object_id": "string", **source.id_columns}
+def _rows(table: pa.Table, start: int, count: int) -> list[dict]:
+    return table.slice(start, count).to_pylist()
+
+
+FILTER_CHUNK = 2000
 
 
 def build_plan(source: Source, preset: str, cols: dict[str, list], runner: _Runner, objects) -> dict:
-    """The ordered, filtered plan from enumerated columns: rows, funnel and plan-stage rejects."""
-    n = len(cols["key"])
-    names = list(cols)
-    rows = [dict(zip(names, vals)) for vals in zip(*(cols[c] for c in names))] if n else []
-    for i, r in enumerate(rows):
-        r["source_index"] = i
+    """The ordered, filtered plan from enumerated columns.
+
+    The plan is an Arrow table (compact: millions of rows cost tens of MB), with the source's
+    columns plus ``source_index`` (position before filters) and ``plan_index``.
+    """
+    types = {"key": pa.string(), "object_id": pa.string(),
+             **{c: pa.type_for_alias(t) for c, t in source.id_columns.items()}}
+    table = pa.table({c: pa.array(v, type=types.get(c)) for c, v in cols.items()})
+    n = table.num_rows
+    table = table.append_column("source_index", pa.array(range(n), pa.int64()))
     funnel = [{"stage": "enumerated", "count": n}]
     rejects = [dict(r) for r in getattr(source, "plan_rejects", [])]
     stages = source.filter_stages(preset)
     if stages:
-        chunk = 2000
-        jobs = [(preset, rows[s:s + chunk]) for s in range(0, n, chunk)]
-        outcomes = [o for part in runner.run(_filter_chunk, jobs, n, "filter") for o in part]
-        kept = []
-        for row, o in zip(rows, outcomes):
-            if o.reject is not None:
-                rejects.append({"key": row["key"], "source_index": row["source_index"], "reason": o.reject,
-                                **{k: row[k] for k in source.id_columns}})
-            elif o.passed == len(stages):
-                kept.append(row)
-        n_rejected = sum(o.reject is not None for o in outcomes)
+        jobs = ((preset, _rows(table, s, FILTER_CHUNK)) for s in range(0, n, FILTER_CHUNK))
+        passed = np.zeros(n, np.int16)
+        is_reject = np.zeros(n, bool)
+        pos = 0
+        for part in runner.run(_filter_chunk, jobs, n, "filter"):
+            for o in part:
+                passed[pos] = o.passed
+                if o.reject is not None:
+                    is_reject[pos] = True
+                    row = table.slice(pos, 1).to_pylist()[0]
+                    rejects.append({"key": row["key"], "source_index": pos, "reason": o.reject,
+                                    **{k: row[k] for k in source.id_columns}})
+                pos += 1
         for k, st in enumerate(stages):
             funnel.append({"stage": st["name"], "params": st["params"], "definition": st.get("definition", ""),
-                           "count": sum(o.reject is None and o.passed > k for o in outcomes)})
-        funnel[0]["rejected_while_filtering"] = n_rejected
-        rows = kept
-    for i, r in enumerate(rows):
-        r["plan_index"] = i
-    return {"rows": rows, "funnel": funnel, "rejects": rejects, "stages": stages}
+                           "count": int(((passed > k) & ~is_reject).sum())})
+        funnel[0]["rejected_while_filtering"] = int(is_reject.sum())
+        table = table.filter(pa.array((passed == len(stages)) & ~is_reject))
+    table = table.append_column("plan_index", pa.array(range(table.num_rows), pa.int64()))
+    return {"table": table, "funnel": funnel, "rejects": rejects, "stages": stages}
 
 
 def _fingerprint(source: Source, preset: str, opts: ConvertOptions) -> dict:
@@ -335,7 +350,7 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
         plan = _load_plan(plan_dir) if plan_json.exists() else None
         cols = source.enumerate(preset) if plan is None else None
         if not (out / objects_mod.TABLE_FILE).exists() or cols is not None:
-            ids = {o for o in (cols["object_id"] if cols is not None else [r["object_id"] for r in plan["rows"]]) if o}
+            ids = set(cols["object_id"] if cols is not None else plan["table"].column("object_id").to_pylist()) - {"", None}
             paths = source.object_paths(ids)
             pool = mp.get_context("fork").Pool(opts.workers) if opts.workers > 1 and len(ids) > 1 else None
             try:
@@ -345,22 +360,26 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
                     pool.close()
                     pool.join()
             table.save(out)
+        timings = {"objects_s": time.time() - t0}
         runner = _Runner(source, out, opts.workers, opts.progress)
         if plan is None:
             # Filters use the table as saved (float32), exactly as every later reader sees it.
             plan = build_plan(source, preset, cols, runner, objects_mod.ObjectTable.load(out))
             _save_plan(plan_dir, plan, fp, source)
-        rows = plan["rows"]
-        n_shards = math.ceil(len(rows) / opts.shard_size)
+        timings["plan_s"] = time.time() - t0 - timings["objects_s"]
+        table = plan["table"]
+        n_shards = math.ceil(table.num_rows / opts.shard_size)
         if opts.dry_run:
             _finalise(out, source, preset, opts, plan, n_shards, dry_run=True)
             return _summary(out, source, preset, plan, n_shards, t0, dry_run=True)
 
         mine = [i for i in range(n_shards) if i % n_parts == k]
         todo = [i for i in mine if not (opts.resume and (out / stats_name(opts.name, i)).exists())]
-        jobs = [(out, opts.name, i, rows[i * opts.shard_size:(i + 1) * opts.shard_size], tuple(sorted(opts.extras)),
-                 opts.strict) for i in todo]
-        total = sum(len(j[3]) for j in jobs)
+        # Jobs are made as the pool asks for them: only the shards in flight are in memory.
+        jobs = ((out, opts.name, i, _rows(table, i * opts.shard_size, opts.shard_size), tuple(sorted(opts.extras)),
+                 opts.strict) for i in todo)
+        total = sum(min(opts.shard_size, table.num_rows - i * opts.shard_size) for i in todo)
+        t_shards = time.time()
         try:
             runner.run(_write_shard, jobs, total, f"{source.name} {preset}")
         except StrictStop as e:
@@ -371,13 +390,15 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
             raise
         runner.close()
         runner = None
+        timings["shards_s"] = time.time() - t_shards
+        timings["shard_samples"] = total
         done = [i for i in range(n_shards) if (out / stats_name(opts.name, i)).exists()]
         if len(done) < n_shards:
             return {"complete": False, "shards_done": len(done), "shards": n_shards, "out": str(out),
                     "line": f"{source.name} {preset}: partition {k}/{n_parts} done; {len(done)} of {n_shards} shards "
                             "complete — index and manifest are written when all shards are"}
         _finalise(out, source, preset, opts, plan, n_shards, dry_run=False)
-        return _summary(out, source, preset, plan, n_shards, t0, dry_run=False)
+        return {**_summary(out, source, preset, plan, n_shards, t0, dry_run=False), "timings": timings}
     finally:
         if runner is not None:
             runner.terminate()
@@ -385,45 +406,61 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
 
 def _save_plan(plan_dir: Path, plan: dict, fp: dict, source) -> None:
     plan_dir.mkdir(exist_ok=True)
-    _write_parquet(_arrow_table(plan["rows"], _plan_columns(source) | {"side": "string"}), plan_dir / "plan.parquet")
+    _write_parquet(plan["table"], plan_dir / "plan.parquet")
     _atomic_write(plan_dir / "plan.json", _json_bytes({"fingerprint": fp, "funnel": plan["funnel"],
                                                          "rejects": plan["rejects"], "stages": plan["stages"]}))
 
 
 def _load_plan(plan_dir: Path) -> dict:
     meta = json.loads((plan_dir / "plan.json").read_text())
-    rows = pq.read_table(plan_dir / "plan.parquet").to_pylist()
-    return {"rows": rows, "funnel": meta["funnel"], "rejects": meta["rejects"], "stages": meta["stages"]}
+    table = pq.read_table(plan_dir / "plan.parquet")
+    return {"table": table, "funnel": meta["funnel"], "rejects": meta["rejects"], "stages": meta["stages"]}
 
 
 def _finalise(out: Path, source: Source, preset: str, opts: ConvertOptions, plan: dict, n_shards: int,
               dry_run: bool) -> None:
-    rows = plan["rows"]
-    id_cols = _plan_columns(source)
-    if dry_run:
-        index_rows = [{**r, "shard": shard_name(opts.name, r["plan_index"] // opts.shard_size)} for r in rows]
-        _write_parquet(_arrow_table(index_rows, {**id_cols, "shard": "string", "side": "string"}), out / INDEX)
-        shards, rejects = [], list(plan["rejects"])
-    else:
-        index_rows, shards, rejects = [], [], list(plan["rejects"])
-        for i in range(n_shards):
-            st = json.loads((out / stats_name(opts.name, i)).read_text())
-            for r in st["rows"]:
-                r["shard"] = st["shard"]
-            index_rows.extend(st["rows"])
-            rejects.extend(st["rejects"])
-            shards.append({"name": st["shard"], "sha256": st["sha256"], "bytes": st["bytes"], "samples": st["count"],
-                           "planned": st["planned"]})
-        cols = {**id_cols, "shard": "string", **schema.SUMMARY_COLUMNS}
-        _write_parquet(_arrow_table(index_rows, cols), out / INDEX)
-        _atomic_write(out / SHARDINDEX, _json_bytes({
-            "__kind__": "wids-shard-index-v1", "wids_version": 1, "name": opts.name,
-            "shardlist": [{"url": s["name"], "nsamples": s["samples"], "filesize": s["bytes"], "sha256": s["sha256"]}
-                          for s in shards]}))
-    _atomic_write(out / REJECTS, b"".join(schema.dumps_json(r) + b"\n" for r in rejects))
+    """Index, rejects, wids index and manifest, streamed shard by shard (memory ~ one shard)."""
+    table = plan["table"]
+    rejects_tmp = out / f".{REJECTS}.tmp{os.getpid()}"
+    shards = []
+    written = 0
+    with open(rejects_tmp, "wb") as rej:
+        for r in plan["rejects"]:
+            rej.write(schema.dumps_json(r) + b"\n")
+        if dry_run:
+            shard_col = pa.array([shard_name(opts.name, i // opts.shard_size) for i in range(table.num_rows)])
+            _write_parquet(table.append_column("shard", shard_col), out / INDEX)
+            n_rejected = len(plan["rejects"])
+        else:
+            n_rejected = len(plan["rejects"])
+            cols = {"key": "string", "plan_index": "int64", "source_index": "int64", "object_id": "string",
+                    **source.id_columns, "shard": "string", **schema.SUMMARY_COLUMNS}
+            arrow_schema = pa.schema([(c, pa.type_for_alias(t)) for c, t in cols.items()])
+            index_tmp = out / f".{INDEX}.tmp{os.getpid()}"
+            with pq.ParquetWriter(index_tmp, arrow_schema, compression="zstd") as pw:
+                for i in range(n_shards):
+                    st = json.loads((out / stats_name(opts.name, i)).read_text())
+                    for r in st["rows"]:
+                        r["shard"] = st["shard"]
+                    if st["rows"]:
+                        pw.write_table(_arrow_table(st["rows"], cols))
+                    for r in st["rejects"]:
+                        rej.write(schema.dumps_json(r) + b"\n")
+                    n_rejected += len(st["rejects"])
+                    written += st["count"]
+                    shards.append({"name": st["shard"], "sha256": st["sha256"], "bytes": st["bytes"],
+                                   "samples": st["count"], "planned": st["planned"]})
+            os.replace(index_tmp, out / INDEX)
+            _atomic_write(out / SHARDINDEX, _json_bytes({
+                "__kind__": "wids-shard-index-v1", "wids_version": 1, "name": opts.name,
+                "shardlist": [{"url": s["name"], "nsamples": s["samples"], "filesize": s["bytes"],
+                               "sha256": s["sha256"]} for s in shards]}))
+        rej.flush()
+        os.fsync(rej.fileno())
+    os.replace(rejects_tmp, out / REJECTS)
     funnel = plan["funnel"]
-    counts = {"enumerated": funnel[0]["count"], "after_filters": len(rows),
-              "rejected": len(rejects), "written": 0 if dry_run else len(index_rows)}
+    counts = {"enumerated": funnel[0]["count"], "after_filters": table.num_rows,
+              "rejected": n_rejected, "written": written}
     tinfo = json.loads((out / objects_mod.INFO_FILE).read_text()) if (out / objects_mod.INFO_FILE).exists() else {}
     manifest = {
         "tool": "hodata", "tool_version": __version__, "schema_version": schema.SCHEMA_VERSION,
