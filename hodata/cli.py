@@ -93,6 +93,9 @@ def cmd_presets(args) -> int:
     for name, cls in sorted(SOURCES.items()):
         if args.dataset and name != args.dataset:
             continue
+        if args.names:
+            print("\n".join(cls.PRESETS))
+            continue
         print(f"{name}: {cls.description}")
         for p in cls.PRESETS.values():
             size = f"{p.official_size:,}" if p.official_size else "-"
@@ -132,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_verify)
     pr = sub.add_parser("presets", help="list the presets of every dataset with their official sizes")
     pr.add_argument("--dataset")
+    pr.add_argument("--names", action="store_true", help="only the preset names, one per line (for scripts)")
     pr.set_defaults(func=cmd_presets)
     g = sub.add_parser("generate", help="write a small synthetic tree in a dataset's real layout")
     g.add_argument("dataset")
