@@ -48,6 +48,9 @@ def _add_convert_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="write only the plan (index.parquet), read no images")
     p.add_argument("--strict", action="store_true", help="stop at the first bad sample")
     p.add_argument("--with", dest="extras", default="", help="extras, comma-separated: depth,seg")
+    p.add_argument("--image-format", choices=("source", "jpg", "png"), default="source",
+                   help="source (default) stores the file's bytes unchanged; jpg/png re-encode, e.g. to save space")
+    p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality for --image-format jpg (default 95)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     for cls in SOURCES.values():
         cls.add_arguments(p)
@@ -66,7 +69,8 @@ def cmd_convert(args) -> int:
     extras = tuple(sorted(e for e in args.extras.split(",") if e))
     opts = ConvertOptions(out=args.out, name=args.name or f"{args.dataset}-{args.split}", shard_size=args.shard_size,
                           workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
-                          dry_run=args.dry_run, extras=extras, progress=not args.no_progress)
+                          dry_run=args.dry_run, extras=extras, progress=not args.no_progress,
+                          image_format=args.image_format, jpeg_quality=args.jpeg_quality)
     for w in source.warnings:
         print(f"hodata: warning: {w}", file=sys.stderr)
     try:
@@ -104,15 +108,17 @@ def cmd_presets(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from hodata.fixtures import dexycb
+    import importlib
 
-    gens = {"dexycb": lambda: dexycb.generate(args.out, subjects=tuple(args.subjects), seed=args.seed,
-                                              frames_per_sequence=None if args.frames == 0 else args.frames,
-                                              meta_only=args.meta_only)}
-    if args.dataset not in gens:
-        raise UsageError(f"generate {args.dataset}: no generator (available: {', '.join(gens)})")
-    g = gens[args.dataset]()
-    print(f"generated {args.dataset} tree at {g.root} ({len(g.frames)} sequences)")
+    from hodata.sources import SOURCES
+
+    if args.dataset not in SOURCES:
+        raise UsageError(f"generate {args.dataset}: unknown dataset (choose from {', '.join(sorted(SOURCES))})")
+    try:
+        module = importlib.import_module(f"hodata.fixtures.{args.dataset}")
+    except ModuleNotFoundError:
+        raise UsageError(f"generate {args.dataset}: no generator") from None
+    print(module.from_cli(args))
     return 0
 
 
@@ -140,9 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="write a small synthetic tree in a dataset's real layout")
     g.add_argument("dataset")
     g.add_argument("--out", required=True, type=Path)
-    g.add_argument("--subjects", type=int, nargs="+", default=[0], help="subject indices 0-9")
-    g.add_argument("--frames", type=int, default=1, help="frames per sequence (0 = the real counts)")
-    g.add_argument("--meta-only", action="store_true", help="no frame files (enough for --dry-run)")
+    g.add_argument("--subjects", type=int, nargs="+", default=[0], help="dexycb: subject indices 0-9")
+    g.add_argument("--frames", type=int, default=1, help="frames per sequence (dexycb: 0 = the real counts)")
+    g.add_argument("--meta-only", action="store_true", help="dexycb: no frame files (enough for --dry-run)")
     g.add_argument("--seed", type=int, default=0)
     g.set_defaults(func=cmd_generate)
     d = sub.add_parser("demo", help="generate sample data, convert it, verify it, print the summary")
@@ -159,6 +165,9 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"hodata: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `hodata presets | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("hodata: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130

@@ -102,3 +102,24 @@ def encode_png(image: np.ndarray) -> bytes:
     if not ok:
         raise SampleError("PNG encoding failed")
     return buf.tobytes()
+
+
+def transcode(data: bytes, fmt: str, jpeg_quality: int = 95) -> bytes:
+    """Re-encode image bytes as ``fmt`` ('jpg' or 'png'); bytes already in ``fmt`` pass through.
+
+    Deterministic for fixed inputs and settings (OpenCV's encoders are), so shards stay
+    byte-reproducible. Colour PNGs become baseline JPEGs without chroma changes beyond
+    OpenCV's defaults.
+    """
+    if image_format(data) == fmt:
+        return data
+    img = decode(data)
+    if fmt == "jpg":
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    elif fmt == "png":
+        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    else:
+        raise ValueError(f"unknown image format {fmt!r}")
+    if not ok:
+        raise SampleError(f"{fmt} encoding failed")
+    return buf.tobytes()

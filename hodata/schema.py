@@ -48,6 +48,7 @@ ARRAY_FIELDS = (
     ArrayField("mano_trans", (3,), "m", "MANO translation as the source gives it"),
     ArrayField("mano_to_cam", (4, 4), "", "takes MANO output (metres, trans added) into this camera frame"),
     ArrayField("obj_pose", (4, 4), "m", "grasped object -> camera, applied to the object table's canonical vertices"),
+    ArrayField("obj_corners3d", (8, 3), "m", "grasped object's 3D box corners, camera frame, where the source gives them"),
 )
 ARRAY_SHAPES = {f.name: f.shape for f in ARRAY_FIELDS}
 

@@ -32,7 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from hodata import __version__, objects as objects_mod, schema
+from hodata import __version__, images, objects as objects_mod, schema
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import Source
 from hodata.tario import ShardTarWriter
@@ -62,6 +62,8 @@ class ConvertOptions:
     extras: tuple[str, ...] = ()
     progress: bool = True
     surface_points: int = objects_mod.DEFAULT_SURFACE_POINTS
+    image_format: str = "source"  # "source" passes the file's bytes through; "jpg"/"png" re-encode
+    jpeg_quality: int = 95
 
 
 def shard_name(name: str, i: int) -> str:
@@ -132,7 +134,7 @@ def _filter_chunk(args):
 
 def _write_shard(args):
     """Write shard i (runs in a worker). Returns its stats dict."""
-    out, name, i, rows, extras, strict = args
+    out, name, i, rows, extras, strict, image_format, jpeg_quality = args
     source: Source = _W["source"]
     objects = _W["objects"]
     t0 = time.time()
@@ -149,6 +151,9 @@ def _write_shard(args):
                     raise SampleError(f"extras {sorted(sample.extras)} != requested {sorted(extras)}")
                 if sample.key != row["key"]:
                     raise SampleError(f"source returned key {sample.key!r} for {row['key']!r}")
+                if image_format != "source" and sample.image_format != image_format:
+                    sample.image = images.transcode(sample.image, image_format, jpeg_quality)
+                    sample.image_format = image_format
                 fields = schema.encode(sample)
                 tw.write_sample(fields.pop("__key__"), fields)
                 kept.append({**{k: v for k, v in row.items() if not k.startswith("_")},
@@ -308,7 +313,8 @@ def _fingerprint(source: Source, preset: str, opts: ConvertOptions) -> dict:
     return {"tool_version": __version__, "schema_version": schema.SCHEMA_VERSION, "dataset": source.name,
             "preset": preset, "root": str(source.root.resolve()), "source": source.fingerprint(),
             "extras": sorted(opts.extras), "shard_size": opts.shard_size, "name": opts.name,
-            "surface_points": opts.surface_points}
+            "surface_points": opts.surface_points,
+            "image_format": opts.image_format, "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" else None}
 
 
 def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
@@ -321,6 +327,10 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
     if bad:
         raise UsageError(f"--with {','.join(sorted(bad))}: not available for {source.name} "
                          f"(supported: {', '.join(source.extras_supported) or 'none'})")
+    if opts.image_format not in ("source", "jpg", "png"):
+        raise UsageError(f"--image-format {opts.image_format}: expected source, jpg or png")
+    if not 1 <= opts.jpeg_quality <= 100:
+        raise UsageError(f"--jpeg-quality {opts.jpeg_quality}: expected 1..100")
     if opts.shard_size < 1:
         raise UsageError(f"--shard-size {opts.shard_size}: must be >= 1")
     k, n_parts = opts.partition
@@ -377,7 +387,7 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
         todo = [i for i in mine if not (opts.resume and (out / stats_name(opts.name, i)).exists())]
         # Jobs are made as the pool asks for them: only the shards in flight are in memory.
         jobs = ((out, opts.name, i, _rows(table, i * opts.shard_size, opts.shard_size), tuple(sorted(opts.extras)),
-                 opts.strict) for i in todo)
+                 opts.strict, opts.image_format, opts.jpeg_quality) for i in todo)
         total = sum(min(opts.shard_size, table.num_rows - i * opts.shard_size) for i in todo)
         t_shards = time.time()
         try:
@@ -468,6 +478,7 @@ def _finalise(out: Path, source: Source, preset: str, opts: ConvertOptions, plan
         "official_size": source.PRESETS[preset].official_size, "name": opts.name,
         "source_root": str(source.root.resolve()), "licence": source.licence, "dry_run": dry_run,
         "options": source.fingerprint(), "extras": sorted(opts.extras),
+        "images": {"format": opts.image_format, "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" else None},
         "conventions": {"camera": "OpenCV (x right, y down, z forward)", "units": "metres; pixels for 2D and K",
                         "joints": "21, standard order (0 wrist; 1-4 thumb; 5-8 index; 9-12 middle; 13-16 ring; 17-20 little)",
                         "missing": "NaN arrays; flags in meta.json"},

@@ -11,7 +11,7 @@ from conftest import run_hodata
 from helpers import npy, read_obj_vertices, tar_samples
 
 ARRAYS = ("intrinsics", "joints3d", "joints2d", "hand_verts", "hand_bbox", "mano_pose", "mano_betas", "mano_trans",
-          "mano_to_cam", "obj_pose")
+          "mano_to_cam", "obj_pose", "obj_corners3d")
 
 
 @pytest.fixture(scope="module")

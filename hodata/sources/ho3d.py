@@ -1,0 +1,275 @@
+"""HO-3D v2 (Hampali et al., CVPR 2020) in the layout of the official release (reference ho3d.md).
+
+Samples follow ``train.txt`` / ``evaluation.txt`` line by line (the evaluation order is the
+challenge's submission order). Meta pickles are opened only through ``hodata.safe_pickle``.
+Everything 3D is converted from the OpenGL camera frame to OpenCV once, here, with
+``C = diag(1, -1, -1)``; joints are reordered from the HO-3D (MANO + tips) order to the
+standard order. MANO parameters are stored as given, with ``mano_to_cam = diag(C, 1)``: MANO
+output (metres, ``handTrans`` added) is in the OpenGL camera, so C takes it into the sample's
+frame without needing the MANO files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+import re
+from pathlib import Path
+
+import numpy as np
+
+from hodata import conventions, geometry, safe_pickle, schema
+from hodata.errors import SampleError, UsageError
+from hodata.sources.base import Preset, Source
+
+IMAGE_SIZE = (640, 480)
+LIST_FILES = {"train": "train.txt", "evaluation": "evaluation.txt"}
+
+# Sequence -> grasped object (ho3d.md §1.1). Used to know the objects before any pickle is
+# read; every sample's own objName is checked against it.
+_TRAIN_GROUPS = {
+    "021_bleach_cleanser": ("ABF10", "ABF11", "ABF12", "ABF13", "ABF14", "SB10", "SB12", "SB14"),
+    "011_banana": ("BB10", "BB11", "BB12", "BB13", "BB14", "SiBF10", "SiBF11", "SiBF12", "SiBF13", "SiBF14"),
+    "010_potted_meat_can": ("GPMF10", "GPMF11", "GPMF12", "GPMF13", "GPMF14"),
+    "037_scissors": ("GSF10", "GSF11", "GSF12", "GSF13", "GSF14"),
+    "003_cracker_box": ("MC1", "MC2", "MC4", "MC5", "MC6"),
+    "035_power_drill": ("MDF10", "MDF11", "MDF12", "MDF13", "MDF14", "ND2"),
+    "006_mustard_bottle": ("SM2", "SM3", "SM4", "SM5"),
+    "025_mug": ("SMu1", "SMu40", "SMu41", "SMu42"),
+    "004_sugar_box": ("SS1", "SS2", "SS3", "ShSu10", "ShSu12", "ShSu13", "ShSu14", "SiS1"),
+}
+_EVALUATION_GROUPS = {
+    "006_mustard_bottle": ("SM1",),
+    "021_bleach_cleanser": ("SB11", "SB13"),
+    "019_pitcher_base": ("AP10", "AP11", "AP12", "AP13", "AP14"),
+    "010_potted_meat_can": ("MPM10", "MPM11", "MPM12", "MPM13", "MPM14"),
+}
+TRAIN_SEQUENCES = {s: o for o, seqs in _TRAIN_GROUPS.items() for s in seqs}
+EVALUATION_SEQUENCES = {s: o for o, seqs in _EVALUATION_GROUPS.items() for s in seqs}
+OBJECTS = tuple(sorted(set(TRAIN_SEQUENCES.values()) | set(EVALUATION_SEQUENCES.values())))
+
+_MULTIVIEW = re.compile(r"^([A-Za-z]+\d)(\d)$")
+
+
+def capture_of(sequence: str) -> str:
+    """The capture a sequence is one camera view of: a two-digit suffix is capture digit +
+    camera digit (ABF10..ABF14 -> ABF1, SMu40..SMu42 -> SMu4); other names are single-view
+    captures of their own (MC1, SM2, ND2, ...)."""
+    m = _MULTIVIEW.match(sequence)
+    return m.group(1) if m else sequence
+
+
+# Capture-level hold-out of train.txt (hodata's definition; the reference names none that is
+# capture-safe). One capture per object that has several, so validation objects are all seen in
+# training: 8 of the 55 train sequences.
+VALIDATION_CAPTURES = ("SB1", "MC6", "ND2", "SM5", "SMu1", "SS3")
+
+PRESETS = {
+    "train": Preset("train", "official train split: every line of train.txt, in order", official_size=66034,
+                    params={"list": "train"}),
+    "evaluation": Preset("evaluation", "official evaluation split: every line of evaluation.txt, in submission "
+                                       "order (hand: root joint and box only)", official_size=11524,
+                         params={"list": "evaluation"}),
+    "capture-train": Preset("capture-train", "train.txt without the validation captures "
+                                             f"({', '.join(VALIDATION_CAPTURES)}; all views of a capture together)",
+                            params={"list": "train", "exclude_captures": VALIDATION_CAPTURES}),
+    "capture-val": Preset("capture-val", "the validation captures of train.txt "
+                                         f"({', '.join(VALIDATION_CAPTURES)}), in train.txt order",
+                          params={"list": "train", "only_captures": VALIDATION_CAPTURES}),
+}
+
+# Keys each kind of meta pickle must have (ho3d.md §2); others are ignored.
+TRAIN_KEYS = ("handPose", "handBeta", "handTrans", "handJoints3D", "camMat", "objRot", "objTrans",
+              "objCorners3D", "objCorners3DRest", "objName")
+EVALUATION_KEYS = ("handJoints3D", "handBoundingBox", "camMat", "objRot", "objTrans", "objCorners3D",
+                   "objCorners3DRest", "objName")
+
+C = conventions.OPENGL_TO_OPENCV
+MANO_TO_CAM = geometry.rigid(C, np.zeros(3))
+_LINE = re.compile(r"^([A-Za-z0-9]+)/(\d{4})$")
+
+
+def _array(meta: dict, key: str, shapes, path) -> np.ndarray:
+    try:
+        a = np.asarray(meta[key], dtype=np.float64)
+    except KeyError:
+        raise SampleError(f"{path}: key {key!r} missing") from None
+    except (TypeError, ValueError):
+        raise SampleError(f"{path}: {key} is not numeric") from None
+    if a.shape not in shapes:
+        raise SampleError(f"{path}: {key} has shape {a.shape}, expected {' or '.join(map(str, shapes))}")
+    if not np.isfinite(a).all():
+        raise SampleError(f"{path}: {key} contains NaN/inf")
+    return a
+
+
+class HO3D(Source):
+    name = "ho3d"
+    description = "HO-3D v2: 68 sequences of one right hand with 10 YCB objects, 640x480 PNG, MANO and object poses"
+    licence = ("HO-3D terms of use: academic, non-commercial research only; redistributing the dataset or shards "
+               "derived from it, in whole or in part, is not allowed without permission. Cite HOnnotate (CVPR 2020).")
+    id_columns = {"sequence": "string", "frame": "string"}
+    PRESETS = PRESETS
+
+    def __init__(self, root, options=None):
+        super().__init__(root, options)
+        if not self.root.is_dir():
+            raise UsageError(f"--root {self.root}: not a directory")
+        if not any((self.root / d).is_dir() for d in LIST_FILES) or not any(
+                (self.root / f).is_file() for f in LIST_FILES.values()):
+            raise UsageError(f"--root {self.root}: not an HO-3D tree (needs train/ or evaluation/ and train.txt "
+                             "or evaluation.txt)")
+        models = self.options.get("ycb_models")
+        self.models_dir = Path(models) if models else self.root / "models"
+        self.options["ycb_models"] = str(self.models_dir)
+        self.plan_rejects: list[dict] = []
+        self._first_object: dict[str, str] = {}
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        g = parser.add_argument_group("ho3d")
+        g.add_argument("--ycb-models", type=Path, default=None,
+                       help="YCB models folder with <objName>/textured_simple.obj (default: ROOT/models)")
+
+    @classmethod
+    def options_from_args(cls, args) -> dict:
+        return {"ycb_models": str(args.ycb_models) if args.ycb_models else None}
+
+    # --- planning -------------------------------------------------------------
+    def list_lines(self, folder: str) -> list[tuple[str, str]]:
+        path = self.root / LIST_FILES[folder]
+        if not path.is_file():
+            raise UsageError(f"--root {self.root}: {path.name} missing (needed for the {folder} presets)")
+        if not (self.root / folder).is_dir():
+            raise UsageError(f"--root {self.root}: {folder}/ folder missing")
+        out = []
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            line = line.strip()
+            if not line:
+                continue
+            m = _LINE.match(line)
+            if not m:
+                raise UsageError(f"{path}:{n}: {line[:60]!r} is not SEQ/NNNN")
+            out.append((m.group(1), m.group(2)))
+        return out
+
+    def _object_of(self, folder: str, sequence: str) -> str:
+        """The sequence's object: from the release table, else from its first meta pickle."""
+        known = (TRAIN_SEQUENCES if folder == "train" else EVALUATION_SEQUENCES).get(sequence)
+        if known:
+            return known
+        if sequence not in self._first_object:
+            name = ""
+            metas = sorted((self.root / folder / sequence / "meta").glob("*.pkl"))
+            for p in metas[:3]:
+                try:
+                    name = str(safe_pickle.load(p).get("objName", ""))
+                    break
+                except Exception:  # noqa: BLE001 - the sample itself is rejected later
+                    continue
+            self._first_object[sequence] = name
+        return self._first_object[sequence]
+
+    def enumerate(self, preset: str) -> dict[str, list]:
+        p = self.PRESETS[preset].params
+        folder = p["list"]
+        lines = self.list_lines(folder)
+        only, exclude = p.get("only_captures"), p.get("exclude_captures")
+        cols = {c: [] for c in ("key", "object_id", "sequence", "frame", "_folder")}
+        self.plan_rejects = []
+        for seq, frame in lines:
+            cap = capture_of(seq)
+            if (only is not None and cap not in only) or (exclude is not None and cap in exclude):
+                continue
+            cols["key"].append(f"ho3d_{folder}_{seq}_{frame}")
+            cols["object_id"].append(self._object_of(folder, seq))
+            cols["sequence"].append(seq)
+            cols["frame"].append(frame)
+            cols["_folder"].append(folder)
+        return cols
+
+    def object_paths(self, object_ids) -> dict[str, Path]:
+        return {o: self.models_dir / o / "textured_simple.obj" for o in object_ids}
+
+    # --- reading --------------------------------------------------------------
+    def load_meta(self, row) -> tuple[dict, Path]:
+        path = self.root / row["_folder"] / row["sequence"] / "meta" / f"{row['frame']}.pkl"
+        try:
+            meta = safe_pickle.load(path)
+        except FileNotFoundError:
+            raise SampleError(f"missing {path}") from None
+        except safe_pickle.UnsafePickleError as e:
+            raise SampleError(f"unsafe pickle refused: {e}") from None
+        except (pickle.UnpicklingError, OSError) as e:
+            raise SampleError(f"corrupt meta pickle: {e}") from None
+        if not isinstance(meta, dict):
+            raise SampleError(f"{path}: not a dict but {type(meta).__name__}")
+        return meta, path
+
+    def read(self, row, extras=()) -> schema.Sample:
+        folder = row["_folder"]
+        meta, path = self.load_meta(row)
+        evaluation = folder == "evaluation"
+        keys = EVALUATION_KEYS if evaluation else TRAIN_KEYS
+        missing = [k for k in keys if k not in meta or meta[k] is None]
+        if missing:
+            raise SampleError(f"{path}: keys missing or None: {', '.join(missing)}")
+        obj_name = str(meta["objName"])
+        if obj_name != row["object_id"]:
+            raise SampleError(f"{path}: objName {obj_name!r} but the sequence's object is {row['object_id']!r}")
+        K = _array(meta, "camMat", [(3, 3)], path)
+        rot = _array(meta, "objRot", [(3,), (3, 1), (1, 3)], path).reshape(3)
+        trans = _array(meta, "objTrans", [(3,), (3, 1), (1, 3)], path).reshape(3)
+        corners = _array(meta, "objCorners3D", [(8, 3)], path)
+        arrays = {
+            "intrinsics": K,
+            # X_cv = C X_gl: R_cv = C R, t_cv = C t against the native YCB model (ho3d.md §3).
+            "obj_pose": geometry.rigid(C @ geometry.axis_angle_to_matrix(rot), C @ trans),
+            "obj_corners3d": corners @ C.T,
+        }
+        extra = {"split": folder}
+        if evaluation:
+            root = _array(meta, "handJoints3D", [(3,), (1, 3)], path).reshape(3)
+            j3 = np.full((21, 3), np.nan)
+            j3[conventions.ROOT_JOINT] = C @ root
+            arrays["joints3d"] = j3
+            arrays["hand_bbox"] = _array(meta, "handBoundingBox", [(4,)], path)
+        else:
+            j3_gl = _array(meta, "handJoints3D", [(21, 3)], path)
+            j3 = conventions.reorder(j3_gl @ C.T, conventions.HO3D_TO_STANDARD)
+            if (j3[:, 2] <= 0).any():
+                raise SampleError(f"{path}: hand joints behind the camera after OpenGL->OpenCV "
+                                  "(expected negative z in the pickle)")
+            arrays.update(joints3d=j3, joints2d=geometry.project(j3, K),
+                          mano_pose=_array(meta, "handPose", [(48,)], path),
+                          mano_betas=_array(meta, "handBeta", [(10,)], path),
+                          mano_trans=_array(meta, "handTrans", [(3,)], path),
+                          mano_to_cam=MANO_TO_CAM)
+        img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']}.png"
+        try:
+            image = img_path.read_bytes()
+        except FileNotFoundError:
+            raise SampleError(f"missing image {img_path}") from None
+        except OSError as e:
+            raise SampleError(f"unreadable image {img_path} ({e})") from None
+        try:
+            sample = schema.make_sample(
+                key=row["key"], dataset=self.name, image=image,
+                ids={c: row[c] for c in self.id_columns}, side="right", object_id=obj_name, arrays=arrays,
+                mano_convention="none" if evaluation else "ho3d_aa48", extra_meta=extra)
+        except SampleError as e:
+            raise SampleError(f"{img_path}: {e}") from None
+        if (sample.width, sample.height) != IMAGE_SIZE:
+            raise SampleError(f"{img_path}: image is {sample.width}x{sample.height}, expected "
+                              f"{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HO-3D v2)")
+        return sample
+
+    def manifest_extra(self, preset: str) -> dict:
+        p = self.PRESETS[preset].params
+        return {"ho3d": {"version": "v2", "list_file": LIST_FILES[p["list"]],
+                         "validation_captures": list(VALIDATION_CAPTURES) if preset.startswith("capture-") else None,
+                         "native_frame": "OpenGL camera, converted with C = diag(1, -1, -1)",
+                         "native_joint_order": "HO-3D (MANO 16 + tips), reordered with "
+                                               f"{list(conventions.HO3D_TO_STANDARD)}",
+                         "fingertips": "HO-3D v2 annotation ids 728/353/442/576/694 (for MANO-derived joints)",
+                         "models": str(self.models_dir)}}
