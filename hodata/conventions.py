@@ -71,6 +71,14 @@ MANO_CONVENTIONS = {
         "flat_hand_mean": True,
         "tips": "ho3d_v2",
     },
+    "obman_grasp_aa48": {
+        "description": "ObMan hand_pose: 48 axis-angle (3 global + 45) of the GraspIt grasp, flat_hand_mean=True "
+        "convention, hand_trans in metres; the grasp frame is not the camera, so mano_to_cam is NaN (unknown) "
+        "and betas are not given; supervise with joints3d / hand_verts",
+        "pose_format": "axisangle48",
+        "flat_hand_mean": True,
+        "tips": "manopth",
+    },
 }
 
 # Fingertip vertex ids (thumb, index, middle, ring, little) per tip set.

@@ -27,6 +27,20 @@ def invert_rigid(T) -> np.ndarray:
     return rigid(R.T, -R.T @ T[:3, 3])
 
 
+def similarity_scale(T) -> float:
+    """Uniform scale s of a similarity 4x4 whose 3x3 block is s * rotation (1 for a rigid one)."""
+    return float(np.cbrt(np.linalg.det(np.asarray(T, dtype=np.float64)[:3, :3])))
+
+
+def invert_similarity(T) -> np.ndarray:
+    """Inverse of a 4x4 whose 3x3 block is s * rotation: (1/s^2) R^T, exact for rigid poses too."""
+    T = np.asarray(T, dtype=np.float64)
+    A = T[:3, :3]
+    s2 = similarity_scale(T) ** 2
+    Ai = A.T / s2
+    return rigid(Ai, -Ai @ T[:3, 3])
+
+
 def axis_angle_to_matrix(rvec) -> np.ndarray:
     """Rodrigues' formula for one axis-angle vector (3,) -> (3, 3)."""
     r = np.asarray(rvec, dtype=np.float64).reshape(3)

@@ -30,19 +30,32 @@ DEFAULT_SURFACE_POINTS = 4096
 def load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (float64, as in the file) and triangle faces of a mesh file (OBJ, PLY, ...).
 
-    A multi-part scene is concatenated into one mesh. Raises SampleError with the path.
+    A multi-part scene is concatenated into one mesh. A ``.pkl`` is a preprocessed mesh cache
+    (``{"vertices": (N, 3), "faces": (M, 3)}``, as ObMan's ``model_normalized.pkl``), opened with
+    the restricted unpickler. Raises SampleError with the path.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise SampleError(f"object model missing: {path}")
-    try:
-        mesh = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
-    except Exception as e:  # noqa: BLE001 - trimesh raises many types on bad files
-        raise SampleError(f"object model unreadable: {path} ({type(e).__name__}: {e})") from None
-    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
-    f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if path.suffix == ".pkl":
+        from hodata import safe_pickle
+
+        try:
+            d = safe_pickle.load(path)
+            v, f = np.asarray(d["vertices"], dtype=np.float64), np.asarray(d["faces"], dtype=np.int64)
+        except Exception as e:  # noqa: BLE001 - unsafe, corrupt or not a mesh dict
+            raise SampleError(f"object model unreadable: {path} ({type(e).__name__}: {e})") from None
+    else:
+        import trimesh
+
+        try:
+            mesh = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
+        except Exception as e:  # noqa: BLE001 - trimesh raises many types on bad files
+            raise SampleError(f"object model unreadable: {path} ({type(e).__name__}: {e})") from None
+        v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
+        f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if f.ndim != 2 or f.shape[1:] != (3,) or (len(f) and (f.min() < 0 or f.max() >= len(v))):
+        raise SampleError(f"object model has invalid faces: {path}")
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or len(f) == 0 or not np.isfinite(v).all():
         raise SampleError(f"object model has no usable geometry: {path}")
     return v, f
@@ -103,16 +116,17 @@ class ObjectTable:
         """Minimum distance (m) between camera-frame ``points`` and the posed object vertices.
 
         Uses a KD-tree of the canonical vertices; the points are moved into the object frame
-        instead of moving every vertex (a rigid pose preserves distances).
+        instead of moving every vertex. A pose may carry a uniform scale s (ObMan): distances
+        in the object frame are then 1/s of those in the camera frame.
         """
         tree = self._trees.get(object_id)
         if tree is None:
             from scipy.spatial import cKDTree
 
             tree = self._trees[object_id] = cKDTree(self.get(object_id)[0])
-        local = geometry.transform_points(geometry.invert_rigid(pose), points)
+        local = geometry.transform_points(geometry.invert_similarity(pose), points)
         d, _ = tree.query(local, k=1)
-        return float(np.min(d))
+        return float(np.min(d)) * geometry.similarity_scale(pose)
 
     def save(self, out_dir: Path) -> None:
         out_dir = Path(out_dir)
@@ -151,24 +165,69 @@ class ObjectTable:
                    faces=[F[foff[i]:foff[i + 1]] for i in range(len(ids))], surface_points=sp, info=info)
 
 
+CACHE_VERSION = 1
+
+
+def cache_dir() -> Path | None:
+    """Where loaded meshes are cached across conversions: ``$HODATA_CACHE/objects`` (default
+    ``~/.cache/hodata/objects``); ``HODATA_CACHE=off`` disables it. Entries are keyed by the
+    file's sha256 and the sampling settings, so a changed file is never served stale."""
+    base = os.environ.get("HODATA_CACHE")
+    if base and base.lower() in ("off", "0", "none"):
+        return None
+    return Path(base or Path.home() / ".cache" / "hodata") / "objects"
+
+
 def _load_one(args):
-    object_id, path, n_points, base_seed, source_root = args
+    object_id, path, n_points, base_seed, source_root, cache = args
     try:
-        v, f = load_mesh(path)
-        pts = sample_surface(v, f, n_points, object_seed(object_id, base_seed))
+        if not Path(path).is_file():
+            raise SampleError(f"object model missing: {path}")
+        digest = _sha256(path)
         rel = os.path.relpath(path, source_root) if source_root else str(path)
-        return object_id, (v, f, pts, {"source": rel, "sha256": _sha256(path), "vertices": len(v), "faces": len(f)}), None
+        seed = object_seed(object_id, base_seed)
+        entry = Path(cache) / f"{digest}-{Path(path).suffix[1:]}-{n_points}-{seed}-v{CACHE_VERSION}.npz" if cache else None
+        hit = False
+        if entry is not None and entry.is_file():
+            try:
+                with np.load(entry, allow_pickle=False) as z:
+                    v, f, pts = z["vertices"], z["faces"], z["surface_points"]
+                hit = True
+            except Exception:  # noqa: BLE001 - a damaged cache entry is rebuilt
+                hit = False
+        if not hit:
+            v, f = load_mesh(path)
+            pts = sample_surface(v, f, n_points, seed)
+            if entry is not None:
+                try:
+                    entry.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = entry.with_name(f".{entry.name}.tmp{os.getpid()}")
+                    with open(tmp, "wb") as fh:
+                        np.savez(fh, vertices=v, faces=f, surface_points=pts)
+                    os.replace(tmp, entry)
+                except OSError:
+                    pass  # caching is an optimisation; an unwritable cache is not an error
+        meta = {"source": rel, "sha256": digest, "vertices": len(v), "faces": len(f)}
+        return object_id, (v, f, pts, meta), None, hit
     except SampleError as e:
-        return object_id, None, str(e)
+        return object_id, None, str(e), False
 
 
 def build(paths: dict[str, Path], *, n_points: int = DEFAULT_SURFACE_POINTS, seed: int = 0,
-          pool=None, source_root: Path | None = None) -> ObjectTable:
-    """Load every object of ``paths`` (id -> model file) once; failures are kept in ``info``."""
-    jobs = [(oid, Path(p), n_points, seed, str(source_root) if source_root else None) for oid, p in sorted(paths.items())]
-    results = pool.map(_load_one, jobs) if pool is not None and len(jobs) > 1 else [_load_one(j) for j in jobs]
+          pool=None, source_root: Path | None = None, cache: Path | None | str = "default") -> ObjectTable:
+    """Load every object of ``paths`` (id -> model file) once, in parallel with ``pool``;
+    failures are kept in ``info``. Meshes come from the cache (``cache_dir()``) when their file
+    is unchanged; ``table.cache_hits`` says how many did."""
+    cache = cache_dir() if cache == "default" else cache
+    jobs = [(oid, Path(p), n_points, seed, str(source_root) if source_root else None, str(cache) if cache else None)
+            for oid, p in sorted(paths.items())]
+    if pool is not None and len(jobs) > 1:
+        results = list(pool.imap(_load_one, jobs, chunksize=max(1, len(jobs) // 64)))
+    else:
+        results = [_load_one(j) for j in jobs]
     ids, V, F, P, objects, failed = [], [], [], [], {}, {}
-    for oid, ok, err in results:
+    hits = sum(r[3] for r in results)
+    for oid, ok, err, _ in results:
         if ok is None:
             failed[oid] = err
             continue
@@ -180,4 +239,6 @@ def build(paths: dict[str, Path], *, n_points: int = DEFAULT_SURFACE_POINTS, see
         objects[oid] = meta
     sp = np.stack(P) if P else np.zeros((0, n_points, 3))
     info = {"surface_points": n_points, "seed": seed, "objects": objects, "failed": failed}
-    return ObjectTable(ids=ids, vertices=V, faces=F, surface_points=sp, info=info)
+    table = ObjectTable(ids=ids, vertices=V, faces=F, surface_points=sp, info=info)
+    table.cache_hits = hits
+    return table

@@ -47,7 +47,8 @@ ARRAY_FIELDS = (
     ArrayField("mano_betas", (10,), "", "MANO shape"),
     ArrayField("mano_trans", (3,), "m", "MANO translation as the source gives it"),
     ArrayField("mano_to_cam", (4, 4), "", "takes MANO output (metres, trans added) into this camera frame"),
-    ArrayField("obj_pose", (4, 4), "m", "grasped object -> camera, applied to the object table's canonical vertices"),
+    ArrayField("obj_pose", (4, 4), "m", "grasped object -> camera, applied to the object table's canonical vertices; "
+               "rigid, or rotation x uniform scale where the source's models are normalised (ObMan)"),
     ArrayField("obj_corners3d", (8, 3), "m", "grasped object's 3D box corners, camera frame, where the source gives them"),
 )
 ARRAY_SHAPES = {f.name: f.shape for f in ARRAY_FIELDS}
@@ -184,9 +185,11 @@ def validate(s: Sample, expected_extras: tuple[str, ...] | None = None) -> list[
         p.append("a hand joint is behind the camera (z <= 0)")
     if np.isfinite(s.arrays["obj_pose"]).all():
         T = s.arrays["obj_pose"].astype(np.float64)
-        R = T[:3, :3]
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or abs(np.linalg.det(R) - 1) > 1e-3:
-            p.append("obj_pose rotation is not orthonormal")
+        A = T[:3, :3]
+        scale = geometry.similarity_scale(T)
+        R = A / scale if scale > 0 else A
+        if not scale > 0 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
+            p.append("obj_pose 3x3 block is not an orthonormal rotation (times a positive uniform scale)")
         if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-6:
             p.append("obj_pose last row is not [0 0 0 1]")
     has_obj_pose = bool(np.isfinite(s.arrays["obj_pose"]).all())

@@ -151,12 +151,17 @@ def _write_shard(args):
                     raise SampleError(f"extras {sorted(sample.extras)} != requested {sorted(extras)}")
                 if sample.key != row["key"]:
                     raise SampleError(f"source returned key {sample.key!r} for {row['key']!r}")
+                if (objects is not None and sample.object_id and sample.flags["has_obj_pose"]
+                        and sample.object_id not in objects):
+                    raise SampleError(objects.info.get("failed", {}).get(sample.object_id)
+                                      or f"object {sample.object_id!r} is not in the object table")
                 if image_format != "source" and sample.image_format != image_format:
                     sample.image = images.transcode(sample.image, image_format, jpeg_quality)
                     sample.image_format = image_format
                 fields = schema.encode(sample)
                 tw.write_sample(fields.pop("__key__"), fields)
                 kept.append({**{k: v for k, v in row.items() if not k.startswith("_")},
+                             **{c: sample.extra_meta.get(c) for c in source.index_columns},
                              **schema.summary(sample, objects)})
             except Exception as e:  # noqa: BLE001 - one bad sample never ends the run
                 reason = str(e) if isinstance(e, SampleError) else f"unexpected {type(e).__name__}: {e}"
@@ -283,7 +288,9 @@ def build_plan(source: Source, preset: str, cols: dict[str, list], runner: _Runn
     table = pa.table({c: pa.array(v, type=types.get(c)) for c, v in cols.items()})
     n = table.num_rows
     table = table.append_column("source_index", pa.array(range(n), pa.int64()))
-    funnel = [{"stage": "enumerated", "count": n}]
+    # Selections a source makes while enumerating (e.g. ObMan --categories) come first.
+    pre = [dict(st) for st in getattr(source, "enumerate_stages", [])]
+    funnel = [{"stage": "enumerated", "count": getattr(source, "enumerated_total", n) if pre else n}] + pre
     rejects = [dict(r) for r in getattr(source, "plan_rejects", [])]
     stages = source.filter_stages(preset)
     if stages:
@@ -355,6 +362,7 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
         p.unlink()
 
     runner = None
+    cache_hits = None
     try:
         # The object table covers every object the candidates reference (filters need it too).
         plan = _load_plan(plan_dir) if plan_json.exists() else None
@@ -365,12 +373,13 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
             pool = mp.get_context("fork").Pool(opts.workers) if opts.workers > 1 and len(ids) > 1 else None
             try:
                 table = objects_mod.build(paths, n_points=opts.surface_points, source_root=source.root, pool=pool)
+                cache_hits = table.cache_hits
             finally:
                 if pool is not None:
                     pool.close()
                     pool.join()
             table.save(out)
-        timings = {"objects_s": time.time() - t0}
+        timings = {"objects_s": time.time() - t0, "objects_from_cache": cache_hits}
         runner = _Runner(source, out, opts.workers, opts.progress)
         if plan is None:
             # Filters use the table as saved (float32), exactly as every later reader sees it.
@@ -444,7 +453,7 @@ def _finalise(out: Path, source: Source, preset: str, opts: ConvertOptions, plan
         else:
             n_rejected = len(plan["rejects"])
             cols = {"key": "string", "plan_index": "int64", "source_index": "int64", "object_id": "string",
-                    **source.id_columns, "shard": "string", **schema.SUMMARY_COLUMNS}
+                    **source.id_columns, "shard": "string", **source.index_columns, **schema.SUMMARY_COLUMNS}
             arrow_schema = pa.schema([(c, pa.type_for_alias(t)) for c, t in cols.items()])
             index_tmp = out / f".{INDEX}.tmp{os.getpid()}"
             with pq.ParquetWriter(index_tmp, arrow_schema, compression="zstd") as pw:

@@ -7,6 +7,14 @@ import pytest
 
 from hodata.fixtures import dexycb as gen_dexycb
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache(tmp_path_factory):
+    """Mesh cache of this test session only (subprocesses inherit it), never ~/.cache."""
+    import os
+
+    os.environ["HODATA_CACHE"] = str(tmp_path_factory.mktemp("hodata_cache"))
+
+
 # Designed hand-object distances (mm), cycled over (sequence, frame) scenes of the small tree.
 DISTANCES_MM = (9.9, 10.1, 3.0, 25.0)
 

@@ -72,7 +72,7 @@ def test_root_only_joints_are_allowed_partial_nan_is_not():
 
 
 def test_bad_pose_and_key_are_caught():
-    with pytest.raises(SampleError, match="orthonormal"):
+    with pytest.raises(SampleError, match="orthonormal rotation"):
         _sample(obj_pose=np.diag([2.0, 1, 1, 1]), intrinsics=np.eye(3))
     with pytest.raises(SampleError, match="dot"):
         schema.make_sample(key="a.b", dataset="t", image=_jpeg(8, 8), ids={}, side="right", arrays={"intrinsics": np.eye(3)})
@@ -112,6 +112,25 @@ def test_kdtree_distance_equals_brute_force():
         brute = min(np.linalg.norm(posed - p, axis=1).min() for p in pts)
         assert table.min_distance("o", T, pts) == pytest.approx(brute, abs=1e-12)
         assert geometry.min_distance_brute(pts, posed) == pytest.approx(brute, abs=1e-12)
+
+
+def test_kdtree_distance_with_a_scaled_pose():
+    from hodata.objects import ObjectTable
+
+    rng = np.random.default_rng(4)
+    V = rng.normal(size=(300, 3))  # a unit-size normalised model, as ShapeNet's
+    table = ObjectTable(ids=["o"], vertices=[V], faces=[np.zeros((1, 3), int)], surface_points=np.zeros((1, 1, 3)))
+    R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R *= np.sign(np.linalg.det(R))
+    T = geometry.rigid(0.17 * R, [0.01, -0.02, 0.6])
+    pts = rng.normal(size=(21, 3)) * 0.1 + [0, 0, 0.6]
+    posed = 0.17 * V @ R.T + T[:3, 3]
+    brute = min(np.linalg.norm(posed - p, axis=1).min() for p in pts)
+    assert table.min_distance("o", T, pts) == pytest.approx(brute, abs=1e-12)
+    assert geometry.similarity_scale(T) == pytest.approx(0.17)
+    np.testing.assert_allclose(geometry.invert_similarity(T) @ T, np.eye(4), atol=1e-12)
+    s = _sample(obj_pose=T, intrinsics=np.eye(3))  # a scaled rotation is a valid pose
+    assert s.flags["has_obj_pose"]
 
 
 def test_reorder_lists_round_trip():

@@ -46,6 +46,8 @@ class Source(ABC):
     licence: ClassVar[str] = ""
     # Identifier columns of index.parquet and their arrow types ("string", "int64").
     id_columns: ClassVar[dict[str, str]]
+    # Dataset-specific scalars of ``Sample.extra_meta`` that also go into index.parquet.
+    index_columns: ClassVar[dict[str, str]] = {}
     PRESETS: ClassVar[dict[str, Preset]]
     extras_supported: ClassVar[tuple[str, ...]] = ()
 
