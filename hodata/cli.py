@@ -50,7 +50,9 @@ def _add_convert_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--with", dest="extras", default="", help="extras, comma-separated: depth,seg")
     p.add_argument("--image-format", choices=("source", "jpg", "png"), default="source",
                    help="source (default) stores the file's bytes unchanged; jpg/png re-encode, e.g. to save space")
-    p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality for --image-format jpg (default 95)")
+    p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality of re-encoded images (default 95)")
+    p.add_argument("--max-side", type=int, default=None,
+                   help="downscale images whose longer side exceeds N pixels (K and 2D joints follow), e.g. 480 for FHB")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     for cls in SOURCES.values():
         cls.add_arguments(p)
@@ -70,7 +72,7 @@ def cmd_convert(args) -> int:
     opts = ConvertOptions(out=args.out, name=args.name or f"{args.dataset}-{args.split}", shard_size=args.shard_size,
                           workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
                           dry_run=args.dry_run, extras=extras, progress=not args.no_progress,
-                          image_format=args.image_format, jpeg_quality=args.jpeg_quality)
+                          image_format=args.image_format, jpeg_quality=args.jpeg_quality, max_side=args.max_side)
     for w in source.warnings:
         print(f"hodata: warning: {w}", file=sys.stderr)
     try:

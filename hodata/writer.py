@@ -32,7 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from hodata import __version__, images, objects as objects_mod, schema
+from hodata import __version__, objects as objects_mod, schema, transforms
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import Source
 from hodata.tario import ShardTarWriter
@@ -64,6 +64,7 @@ class ConvertOptions:
     surface_points: int = objects_mod.DEFAULT_SURFACE_POINTS
     image_format: str = "source"  # "source" passes the file's bytes through; "jpg"/"png" re-encode
     jpeg_quality: int = 95
+    max_side: int | None = None  # downscale images whose longer side exceeds this (K follows)
 
 
 def shard_name(name: str, i: int) -> str:
@@ -134,7 +135,7 @@ def _filter_chunk(args):
 
 def _write_shard(args):
     """Write shard i (runs in a worker). Returns its stats dict."""
-    out, name, i, rows, extras, strict, image_format, jpeg_quality = args
+    out, name, i, rows, extras, strict, image_format, jpeg_quality, max_side = args
     source: Source = _W["source"]
     objects = _W["objects"]
     t0 = time.time()
@@ -155,9 +156,10 @@ def _write_shard(args):
                         and sample.object_id not in objects):
                     raise SampleError(objects.info.get("failed", {}).get(sample.object_id)
                                       or f"object {sample.object_id!r} is not in the object table")
-                if image_format != "source" and sample.image_format != image_format:
-                    sample.image = images.transcode(sample.image, image_format, jpeg_quality)
-                    sample.image_format = image_format
+                if max_side:
+                    transforms.downscale(sample, max_side, jpeg_quality)
+                if image_format != "source":
+                    transforms.transcode(sample, image_format, jpeg_quality)
                 fields = schema.encode(sample)
                 tw.write_sample(fields.pop("__key__"), fields)
                 kept.append({**{k: v for k, v in row.items() if not k.startswith("_")},
@@ -321,7 +323,8 @@ def _fingerprint(source: Source, preset: str, opts: ConvertOptions) -> dict:
             "preset": preset, "root": str(source.root.resolve()), "source": source.fingerprint(),
             "extras": sorted(opts.extras), "shard_size": opts.shard_size, "name": opts.name,
             "surface_points": opts.surface_points,
-            "image_format": opts.image_format, "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" else None}
+            "image_format": opts.image_format, "max_side": opts.max_side,
+            "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" or opts.max_side else None}
 
 
 def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
@@ -338,6 +341,11 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
         raise UsageError(f"--image-format {opts.image_format}: expected source, jpg or png")
     if not 1 <= opts.jpeg_quality <= 100:
         raise UsageError(f"--jpeg-quality {opts.jpeg_quality}: expected 1..100")
+    if opts.max_side is not None and opts.max_side < 16:
+        raise UsageError(f"--max-side {opts.max_side}: must be >= 16")
+    if opts.max_side and opts.extras:
+        raise UsageError(f"--max-side cannot be combined with --with {','.join(opts.extras)} (extras keep the "
+                         "source resolution)")
     if opts.shard_size < 1:
         raise UsageError(f"--shard-size {opts.shard_size}: must be >= 1")
     k, n_parts = opts.partition
@@ -396,7 +404,7 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
         todo = [i for i in mine if not (opts.resume and (out / stats_name(opts.name, i)).exists())]
         # Jobs are made as the pool asks for them: only the shards in flight are in memory.
         jobs = ((out, opts.name, i, _rows(table, i * opts.shard_size, opts.shard_size), tuple(sorted(opts.extras)),
-                 opts.strict, opts.image_format, opts.jpeg_quality) for i in todo)
+                 opts.strict, opts.image_format, opts.jpeg_quality, opts.max_side) for i in todo)
         total = sum(min(opts.shard_size, table.num_rows - i * opts.shard_size) for i in todo)
         t_shards = time.time()
         try:
@@ -487,7 +495,8 @@ def _finalise(out: Path, source: Source, preset: str, opts: ConvertOptions, plan
         "official_size": source.PRESETS[preset].official_size, "name": opts.name,
         "source_root": str(source.root.resolve()), "licence": source.licence, "dry_run": dry_run,
         "options": source.fingerprint(), "extras": sorted(opts.extras),
-        "images": {"format": opts.image_format, "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" else None},
+        "images": {"format": opts.image_format, "max_side": opts.max_side,
+                   "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" or opts.max_side else None},
         "conventions": {"camera": "OpenCV (x right, y down, z forward)", "units": "metres; pixels for 2D and K",
                         "joints": "21, standard order (0 wrist; 1-4 thumb; 5-8 index; 9-12 middle; 13-16 ring; 17-20 little)",
                         "missing": "NaN arrays; flags in meta.json"},

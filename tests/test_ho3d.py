@@ -161,7 +161,7 @@ def test_transcoding_to_jpeg_is_opt_in(ho3d, tmp_path):
         assert set(k for k in f if k.startswith("rgb.")) == {"rgb.jpg"}
         img = cv2.imdecode(np.frombuffer(f["rgb.jpg"], np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (480, 640, 3)
-    assert json.loads((out / "manifest.json").read_text())["images"] == {"format": "jpg", "jpeg_quality": 90}
+    assert json.loads((out / "manifest.json").read_text())["images"] == {"format": "jpg", "jpeg_quality": 90, "max_side": None}
 
 
 class _Evil:

@@ -145,7 +145,7 @@ class DexYCB(Source):
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         g = parser.add_argument_group("dexycb")
         g.add_argument("--contact-mm", type=float, default=DEFAULT_CONTACT_MM,
-                       help="DexYCB⁻ threshold: keep a frame when hand and object are at most this far apart (mm)")
+                       help="DexYCB⁻ / FHB⁻ threshold: keep a frame when hand and object are at most this far apart (mm)")
         g.add_argument("--contact-points", choices=("joints", "verts"), default="joints",
                        help="hand points for the DexYCB⁻ distance: the 21 joints, or the 778 MANO vertices")
 
