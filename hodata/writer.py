@@ -409,7 +409,7 @@ def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
         t_shards = time.time()
         try:
             runner.run(_write_shard, jobs, total, f"{source.name} {preset}")
-        except StrictStop as e:
+        except StrictStop:
             runner.terminate()
             runner = None
             for p in out.glob(".*.tmp*"):

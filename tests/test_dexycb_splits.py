@@ -1,7 +1,6 @@
 """The 12 official presets reproduce the toolkit's sizes and order on a tree with the real counts."""
 
 import json
-from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest

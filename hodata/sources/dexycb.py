@@ -19,6 +19,7 @@ from hodata import geometry, schema
 from hodata.npio import read_npz
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import FilterOutcome, Preset, Source
+from hodata.sources.reading import read_image
 
 # Subject folders by index; old downloads use person names with the same date prefix.
 SUBJECTS = (
@@ -325,12 +326,7 @@ class DexYCB(Source):
         lab = self._labels(row, with_seg="seg" in extras)
         cam = self._cam_dir(row)
         img_path = cam / f"color_{row['frame']:06d}.jpg"
-        try:
-            image = img_path.read_bytes()
-        except FileNotFoundError:
-            raise SampleError(f"missing image {img_path}") from None
-        except OSError as e:
-            raise SampleError(f"unreadable image {img_path} ({e})") from None
+        image = read_image(img_path)
         arrays = {"intrinsics": self.intrinsics(row["serial"])}
         if lab["has_hand"]:
             pose_m = lab["pose_m"]
@@ -343,10 +339,7 @@ class DexYCB(Source):
         extra_bytes = {}
         if "depth" in extras:
             dpath = cam / f"aligned_depth_to_color_{row['frame']:06d}.png"
-            try:
-                extra_bytes["depth"] = dpath.read_bytes()
-            except OSError:
-                raise SampleError(f"missing depth {dpath}") from None
+            extra_bytes["depth"] = read_image(dpath, "depth")
         if "seg" in extras:
             if lab["seg"] is None or lab["seg"].shape != (IMAGE_SIZE[1], IMAGE_SIZE[0]):
                 raise SampleError(f"{lab['path']}: seg missing or not {IMAGE_SIZE[1]}x{IMAGE_SIZE[0]}")

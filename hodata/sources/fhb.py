@@ -23,6 +23,7 @@ import numpy as np
 from hodata import conventions, geometry, schema
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import FilterOutcome, Preset, Source
+from hodata.sources.reading import read_image
 
 IMAGE_SIZE = (1920, 1080)
 K_COLOUR = np.array([[1395.749023, 0.0, 935.732544], [0.0, 1395.749268, 540.681030], [0.0, 0.0, 1.0]])
@@ -307,12 +308,7 @@ class FHB(Source):
         if pose is not None:
             arrays["obj_pose"] = pose
         img = self._seq_dir("Video_files", row) / "color" / f"color_{row['frame']:04d}.jpeg"
-        try:
-            image = img.read_bytes()
-        except FileNotFoundError:
-            raise SampleError(f"missing image {img}") from None
-        except OSError as e:
-            raise SampleError(f"unreadable image {img} ({e})") from None
+        image = read_image(img)
         try:
             sample = schema.make_sample(key=row["key"], dataset=self.name, image=image,
                                         ids={c: row[c] for c in self.id_columns}, side="right",

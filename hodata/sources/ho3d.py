@@ -12,7 +12,6 @@ frame without needing the MANO files.
 from __future__ import annotations
 
 import argparse
-import pickle
 import re
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 from hodata import conventions, geometry, safe_pickle, schema
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import Preset, Source
+from hodata.sources.reading import checked_array, load_pickle_dict, read_image
 
 IMAGE_SIZE = (640, 480)
 LIST_FILES = {"train": "train.txt", "evaluation": "evaluation.txt"}
@@ -87,20 +87,6 @@ EVALUATION_KEYS = ("handJoints3D", "handBoundingBox", "camMat", "objRot", "objTr
 C = conventions.OPENGL_TO_OPENCV
 MANO_TO_CAM = geometry.rigid(C, np.zeros(3))
 _LINE = re.compile(r"^([A-Za-z0-9]+)/(\d{4})$")
-
-
-def _array(meta: dict, key: str, shapes, path) -> np.ndarray:
-    try:
-        a = np.asarray(meta[key], dtype=np.float64)
-    except KeyError:
-        raise SampleError(f"{path}: key {key!r} missing") from None
-    except (TypeError, ValueError):
-        raise SampleError(f"{path}: {key} is not numeric") from None
-    if a.shape not in shapes:
-        raise SampleError(f"{path}: {key} has shape {a.shape}, expected {' or '.join(map(str, shapes))}")
-    if not np.isfinite(a).all():
-        raise SampleError(f"{path}: {key} contains NaN/inf")
-    return a
 
 
 class HO3D(Source):
@@ -194,17 +180,7 @@ class HO3D(Source):
     # --- reading --------------------------------------------------------------
     def load_meta(self, row) -> tuple[dict, Path]:
         path = self.root / row["_folder"] / row["sequence"] / "meta" / f"{row['frame']}.pkl"
-        try:
-            meta = safe_pickle.load(path)
-        except FileNotFoundError:
-            raise SampleError(f"missing {path}") from None
-        except safe_pickle.UnsafePickleError as e:
-            raise SampleError(f"unsafe pickle refused: {e}") from None
-        except (pickle.UnpicklingError, OSError) as e:
-            raise SampleError(f"corrupt meta pickle: {e}") from None
-        if not isinstance(meta, dict):
-            raise SampleError(f"{path}: not a dict but {type(meta).__name__}")
-        return meta, path
+        return load_pickle_dict(path), path
 
     def read(self, row, extras=()) -> schema.Sample:
         folder = row["_folder"]
@@ -217,10 +193,10 @@ class HO3D(Source):
         obj_name = str(meta["objName"])
         if obj_name != row["object_id"]:
             raise SampleError(f"{path}: objName {obj_name!r} but the sequence's object is {row['object_id']!r}")
-        K = _array(meta, "camMat", [(3, 3)], path)
-        rot = _array(meta, "objRot", [(3,), (3, 1), (1, 3)], path).reshape(3)
-        trans = _array(meta, "objTrans", [(3,), (3, 1), (1, 3)], path).reshape(3)
-        corners = _array(meta, "objCorners3D", [(8, 3)], path)
+        K = checked_array(meta, "camMat", [(3, 3)], path)
+        rot = checked_array(meta, "objRot", [(3,), (3, 1), (1, 3)], path).reshape(3)
+        trans = checked_array(meta, "objTrans", [(3,), (3, 1), (1, 3)], path).reshape(3)
+        corners = checked_array(meta, "objCorners3D", [(8, 3)], path)
         arrays = {
             "intrinsics": K,
             # X_cv = C X_gl: R_cv = C R, t_cv = C t against the native YCB model (ho3d.md §3).
@@ -229,29 +205,24 @@ class HO3D(Source):
         }
         extra = {"split": folder}
         if evaluation:
-            root = _array(meta, "handJoints3D", [(3,), (1, 3)], path).reshape(3)
+            root = checked_array(meta, "handJoints3D", [(3,), (1, 3)], path).reshape(3)
             j3 = np.full((21, 3), np.nan)
             j3[conventions.ROOT_JOINT] = C @ root
             arrays["joints3d"] = j3
-            arrays["hand_bbox"] = _array(meta, "handBoundingBox", [(4,)], path)
+            arrays["hand_bbox"] = checked_array(meta, "handBoundingBox", [(4,)], path)
         else:
-            j3_gl = _array(meta, "handJoints3D", [(21, 3)], path)
+            j3_gl = checked_array(meta, "handJoints3D", [(21, 3)], path)
             j3 = conventions.reorder(j3_gl @ C.T, conventions.HO3D_TO_STANDARD)
             if (j3[:, 2] <= 0).any():
                 raise SampleError(f"{path}: hand joints behind the camera after OpenGL->OpenCV "
                                   "(expected negative z in the pickle)")
             arrays.update(joints3d=j3, joints2d=geometry.project(j3, K),
-                          mano_pose=_array(meta, "handPose", [(48,)], path),
-                          mano_betas=_array(meta, "handBeta", [(10,)], path),
-                          mano_trans=_array(meta, "handTrans", [(3,)], path),
+                          mano_pose=checked_array(meta, "handPose", [(48,)], path),
+                          mano_betas=checked_array(meta, "handBeta", [(10,)], path),
+                          mano_trans=checked_array(meta, "handTrans", [(3,)], path),
                           mano_to_cam=MANO_TO_CAM)
         img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']}.png"
-        try:
-            image = img_path.read_bytes()
-        except FileNotFoundError:
-            raise SampleError(f"missing image {img_path}") from None
-        except OSError as e:
-            raise SampleError(f"unreadable image {img_path} ({e})") from None
+        image = read_image(img_path)
         try:
             sample = schema.make_sample(
                 key=row["key"], dataset=self.name, image=image,

@@ -10,15 +10,15 @@ here. Objects are ShapeNetCore.v2 models in their normalised frame; the object p
 from __future__ import annotations
 
 import argparse
-import pickle
 import re
 from pathlib import Path
 
 import numpy as np
 
-from hodata import conventions, geometry, images, safe_pickle, schema
+from hodata import conventions, geometry, images, schema
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import Preset, Source
+from hodata.sources.reading import checked_array, load_pickle_dict, read_image
 
 IMAGE_SIZE = (256, 256)
 INTRINSICS = np.array([[480.0, 0.0, 128.0], [0.0, 480.0, 128.0], [0.0, 0.0, 1.0]])
@@ -55,20 +55,6 @@ def decode_depth(v: np.ndarray, far: float, near: float) -> np.ndarray:
     d = (v - 1.0) / 254.0 * (far - near) + near
     d[v == 0] = np.nan
     return d
-
-
-def _meta_array(meta: dict, key: str, path) -> np.ndarray:
-    try:
-        a = np.asarray(meta[key], dtype=np.float64)
-    except KeyError:
-        raise SampleError(f"{path}: key {key!r} missing") from None
-    except (TypeError, ValueError):
-        raise SampleError(f"{path}: {key} is not numeric") from None
-    if a.shape != REQUIRED[key]:
-        raise SampleError(f"{path}: {key} has shape {a.shape}, expected {REQUIRED[key]}")
-    if not np.isfinite(a).all():
-        raise SampleError(f"{path}: {key} contains NaN/inf")
-    return a
 
 
 class ObMan(Source):
@@ -125,17 +111,7 @@ class ObMan(Source):
         return self.root / split / "meta" / f"{sample_id}.pkl"
 
     def _load_meta(self, path: Path) -> dict:
-        try:
-            meta = safe_pickle.load(path)
-        except FileNotFoundError:
-            raise SampleError(f"missing {path}") from None
-        except safe_pickle.UnsafePickleError as e:
-            raise SampleError(f"unsafe pickle refused: {e}") from None
-        except (pickle.UnpicklingError, OSError) as e:
-            raise SampleError(f"corrupt meta pickle: {e}") from None
-        if not isinstance(meta, dict):
-            raise SampleError(f"{path}: not a dict but {type(meta).__name__}")
-        return meta
+        return load_pickle_dict(path)
 
     def _object_of(self, meta: dict, path) -> tuple[str, str]:
         try:
@@ -199,7 +175,7 @@ class ObMan(Source):
         side = str(meta.get("side", "right"))
         if side != "right":
             raise SampleError(f"{path}: side {side!r}; ObMan hands are right hands")
-        a = {k: _meta_array(meta, k, path) for k in REQUIRED}
+        a = {k: checked_array(meta, k, REQUIRED[k], path) for k in REQUIRED}
         affine = a["affine_transform"]
         if np.abs(affine[3] - [0, 0, 0, 1]).max() > 1e-6:
             raise SampleError(f"{path}: affine_transform last row is not [0 0 0 1]")
@@ -228,12 +204,7 @@ class ObMan(Source):
             if pca.shape == (45,) and np.isfinite(pca).all():
                 extra["pca_pose"] = [float(x) for x in pca]
         img_path = self.root / split / "rgb" / f"{sid}.jpg"
-        try:
-            image = img_path.read_bytes()
-        except FileNotFoundError:
-            raise SampleError(f"missing image {img_path}") from None
-        except OSError as e:
-            raise SampleError(f"unreadable image {img_path} ({e})") from None
+        image = read_image(img_path)
         extra_bytes = {}
         if "depth" in extras:
             extra_bytes["depth"] = self._depth_png(split, sid, meta, path)
@@ -250,11 +221,7 @@ class ObMan(Source):
         return sample
 
     def _read_3ch(self, path: Path) -> np.ndarray:
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise SampleError(f"missing {path}") from None
-        img = images.decode(data)
+        img = images.decode(read_image(path, "file"))
         if img.shape != (IMAGE_SIZE[1], IMAGE_SIZE[0], 3) or img.dtype != np.uint8:
             raise SampleError(f"{path}: expected a 256x256 3-channel 8-bit PNG, got {img.dtype}{img.shape}")
         return img
