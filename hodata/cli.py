@@ -54,6 +54,9 @@ def _add_convert_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-side", type=int, default=None,
                    help="downscale images whose longer side exceeds N pixels (K and 2D joints follow), e.g. 480 for FHB")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--mano-dir", type=Path, default=None,
+                   help="folder with MANO_RIGHT.pkl / MANO_LEFT.pkl (or $HODATA_MANO_DIR): also store hand vertices "
+                        "computed from the MANO parameters (dexycb, ho3d); needed for --contact-points verts")
     for cls in SOURCES.values():
         cls.add_arguments(p)
 
@@ -63,7 +66,11 @@ def cmd_convert(args) -> int:
     from hodata.writer import ConvertOptions, StrictStop, convert
 
     cls = SOURCES[args.dataset]
-    source = cls(args.root, cls.options_from_args(args))
+    options = cls.options_from_args(args)
+    mano_dir = args.mano_dir or (os.environ.get("HODATA_MANO_DIR") if cls.mano_capable else None)
+    if mano_dir:
+        options["mano_dir"] = str(mano_dir)
+    source = cls(args.root, options)
     if args.split not in cls.PRESETS:
         raise UsageError(f"--split {args.split}: unknown {args.dataset} preset (choose from {', '.join(cls.PRESETS)})")
     if args.workers < 1:
@@ -124,6 +131,31 @@ def cmd_generate(args) -> int:
     return 0
 
 
+def cmd_eval(args) -> int:
+    from hodata import evaluation
+
+    if args.benchmark == "ho3d":
+        for opt in ("pred", "gt_xyz", "gt_verts", "out"):
+            if getattr(args, opt) is None:
+                raise UsageError(f"eval ho3d needs --{opt.replace('_', '-')}")
+        scores = evaluation.run_ho3d(args.pred, args.gt_xyz, args.gt_verts, args.out, expected_frames=args.frames)
+        for k in evaluation.HO3D_KEYS:
+            print(f"{k}: {scores[k]:f}")
+        print(evaluation.ho3d_paper_line(scores))
+        return 0
+    if args.results is None or args.split_dir is None:
+        raise UsageError("eval dexycb needs --results and --split-dir")
+    res = evaluation.evaluate_dexycb(evaluation.read_dexycb_results(args.results),
+                                     evaluation.dexycb_ground_truth(args.split_dir))
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "dexycb_hpe.json").write_text(__import__("json").dumps(res, indent=1) + "\n")
+    for k in ("absolute", "root_relative", "procrustes"):
+        print(f"{k:<14} MPJPE {res[f'{k}_mpjpe_mm']:8.4f} mm   AUC {res[f'{k}_auc']:.4f}")
+    print(f"({res['samples']} annotated samples)")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from hodata.demo import run_demo
 
@@ -153,6 +185,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--meta-only", action="store_true", help="dexycb: no frame files (enough for --dry-run)")
     g.add_argument("--seed", type=int, default=0)
     g.set_defaults(func=cmd_generate)
+    e = sub.add_parser("eval", help="official benchmark metrics: ho3d (challenge) or dexycb (hand pose)")
+    e.add_argument("benchmark", choices=("ho3d", "dexycb"))
+    e.add_argument("--pred", type=Path, help="ho3d: pred.json ([xyz_list, verts_list], OpenGL, HO-3D order, m)")
+    e.add_argument("--gt-xyz", type=Path, help="ho3d: evaluation_xyz.json")
+    e.add_argument("--gt-verts", type=Path, help="ho3d: evaluation_verts.json")
+    e.add_argument("--frames", type=int, default=11524, help="ho3d: expected frame count (v2: 11524)")
+    e.add_argument("--results", type=Path, help="dexycb: result file (index + 63 numbers in mm per line)")
+    e.add_argument("--split-dir", type=Path, help="dexycb: the converted output of the evaluated split (s0-test, ...)")
+    e.add_argument("--out", type=Path, help="folder for scores.txt / scores.json (ho3d) or dexycb_hpe.json")
+    e.set_defaults(func=cmd_eval)
     d = sub.add_parser("demo", help="generate sample data, convert it, verify it, print the summary")
     d.add_argument("--out", default="demo_out", help="working directory (default ./demo_out)")
     d.add_argument("--workers", type=int, default=2)

@@ -13,6 +13,11 @@ def _private_cache(tmp_path_factory):
     import os
 
     os.environ["HODATA_CACHE"] = str(tmp_path_factory.mktemp("hodata_cache"))
+    # Real MANO files (if the user has them) are only for the test that asks for them: conversions
+    # in the other tests must not pick them up.
+    real = os.environ.pop("HODATA_MANO_DIR", None)
+    if real:
+        os.environ["HODATA_REAL_MANO_DIR"] = real
 
 
 # Designed hand-object distances (mm), cycled over (sequence, frame) scenes of the small tree.

@@ -50,11 +50,31 @@ class Source(ABC):
     index_columns: ClassVar[dict[str, str]] = {}
     PRESETS: ClassVar[dict[str, Preset]]
     extras_supported: ClassVar[tuple[str, ...]] = ()
+    # Sources whose MANO parameters can be turned into hand vertices with the user's MANO files.
+    mano_capable: ClassVar[bool] = False
 
     def __init__(self, root: Path, options: dict | None = None):
         self.root = Path(root)
         self.options = dict(options or {})
         self.warnings: list[str] = []
+        self._mano = None
+        if self.options.get("mano_dir"):
+            from hodata import mano
+            from hodata.errors import UsageError
+
+            if not self.mano_capable:
+                raise UsageError(f"--mano-dir: {self.name} does not use MANO files")
+            self._mano = mano.load_models(self.options["mano_dir"])
+            self.options["mano_files"] = {s: m.source for s, m in self._mano.items()}
+
+    def mano_vertices(self, arrays: dict, convention: str, side: str):
+        """Camera-frame MANO vertices of a sample's stored parameters, when ``--mano-dir`` was given."""
+        if self._mano is None:
+            return None
+        from hodata import mano
+
+        out = mano.sample_to_camera(arrays, convention, self._mano, side)
+        return None if out is None else out[0]
 
     # --- command line ---------------------------------------------------------
     @classmethod

@@ -108,6 +108,7 @@ class DexYCB(Source):
     id_columns = {"subject": "string", "sequence": "string", "serial": "string", "frame": "int64"}
     PRESETS = PRESETS
     extras_supported = ("depth", "seg")
+    mano_capable = True
 
     def __init__(self, root, options=None):
         super().__init__(root, options)
@@ -130,9 +131,10 @@ class DexYCB(Source):
             self.warnings.append(f"tree lacks {len(missing)} of 10 subjects: {', '.join(missing)}")
         if self.options["contact_points"] not in ("joints", "verts"):
             raise UsageError(f"--contact-points {self.options['contact_points']}: expected joints or verts")
-        if self.options["contact_points"] == "verts":
-            raise UsageError("--contact-points verts needs MANO files (--mano-dir), which this version cannot use yet; "
-                             "use --contact-points joints")
+        if self.options["contact_points"] == "verts" and self._mano is None:
+            from hodata.mano import DOWNLOAD_HINT
+
+            raise UsageError(f"--contact-points verts needs the MANO files: {DOWNLOAD_HINT}")
         if not self.options["contact_mm"] > 0:
             raise UsageError(f"--contact-mm {self.options['contact_mm']}: must be > 0")
         self._sequences: dict[int, list[str]] = {}
@@ -279,7 +281,10 @@ class DexYCB(Source):
             if row["object_id"] not in objects:
                 out.append(FilterOutcome(1, f"object model unavailable: {objects.info.get('failed', {}).get(row['object_id'], row['object_id'])}"))
                 continue
-            d = objects.min_distance(row["object_id"], pose, j3)
+            points = j3
+            if self.options["contact_points"] == "verts":
+                points = self.mano_vertices(self._mano_arrays(row, lab), "dexycb_pca45", row["side"])
+            d = objects.min_distance(row["object_id"], pose, points)
             out.append(FilterOutcome(2 if d <= thr else 1))
         return out
 
@@ -321,6 +326,12 @@ class DexYCB(Source):
         return {"pose_m": pose_m, "joints3d": j3, "joints2d": j2, "has_hand": has_hand, "has_2d": has_2d,
                 "obj_pose": pose, "seg": seg, "path": path}
 
+    def _mano_arrays(self, row, lab) -> dict:
+        pose_m = lab["pose_m"]
+        m = self.meta(row["subject"], row["sequence"])
+        return {"mano_pose": pose_m[:48], "mano_trans": pose_m[48:51], "mano_betas": self.betas(m["mano_calib"]),
+                "mano_to_cam": np.eye(4)}
+
     def read(self, row, extras=()) -> schema.Sample:
         m = self.meta(row["subject"], row["sequence"])
         lab = self._labels(row, with_seg="seg" in extras)
@@ -329,9 +340,10 @@ class DexYCB(Source):
         image = read_image(img_path)
         arrays = {"intrinsics": self.intrinsics(row["serial"])}
         if lab["has_hand"]:
-            pose_m = lab["pose_m"]
-            arrays.update(joints3d=lab["joints3d"], mano_pose=pose_m[:48], mano_trans=pose_m[48:51],
-                          mano_betas=self.betas(m["mano_calib"]), mano_to_cam=np.eye(4))
+            arrays.update(joints3d=lab["joints3d"], **self._mano_arrays(row, lab))
+            verts = self.mano_vertices(arrays, "dexycb_pca45", m["side"])
+            if verts is not None:
+                arrays["hand_verts"] = verts
         if lab["has_2d"]:
             arrays["joints2d"] = lab["joints2d"]
         if lab["obj_pose"] is not None:

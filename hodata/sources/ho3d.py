@@ -96,6 +96,7 @@ class HO3D(Source):
                "derived from it, in whole or in part, is not allowed without permission. Cite HOnnotate (CVPR 2020).")
     id_columns = {"sequence": "string", "frame": "string"}
     PRESETS = PRESETS
+    mano_capable = True
 
     def __init__(self, root, options=None):
         super().__init__(root, options)
@@ -221,6 +222,9 @@ class HO3D(Source):
                           mano_betas=checked_array(meta, "handBeta", [(10,)], path),
                           mano_trans=checked_array(meta, "handTrans", [(3,)], path),
                           mano_to_cam=MANO_TO_CAM)
+            verts = self.mano_vertices(arrays, "ho3d_aa48", "right")
+            if verts is not None:
+                arrays["hand_verts"] = verts
         img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']}.png"
         image = read_image(img_path)
         try:

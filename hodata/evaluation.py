@@ -1,0 +1,182 @@
+"""Benchmark evaluators: the HO-3D v2 challenge (ho3d.md §5) and the DexYCB hand-pose
+protocol (dexycb.md §7), plus the HO-3D ``pred.json`` writer. Metrics come from
+``hodata.metrics``; this module reads and writes the benchmarks' files.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from hodata import conventions, metrics
+from hodata.errors import UsageError
+
+HO3D_EVAL_FRAMES = 11524
+HO3D_THRESHOLDS = np.linspace(0.0, 0.05, 100)     # metres
+DEXYCB_THRESHOLDS_MM = np.linspace(0.0, 50.0, 100)
+HO3D_KEYS = ("xyz_mean3d", "xyz_auc3d", "xyz_procrustes_al_mean3d", "xyz_procrustes_al_auc3d",
+             "xyz_scale_trans_al_mean3d", "xyz_scale_trans_al_auc3d", "mesh_mean3d", "mesh_auc3d",
+             "mesh_al_mean3d", "mesh_al_auc3d", "f_score_5", "f_al_score_5", "f_score_15", "f_al_score_15")
+# In the HO-3D order, the scale/translation alignment uses the wrist (0) and middle 1 (4).
+HO3D_ROOT, HO3D_SCALE_REF = 0, 4
+C = conventions.OPENGL_TO_OPENCV
+
+
+def _load_json(path: Path, what: str):
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UsageError(f"{what} {path}: not found") from None
+    except (OSError, ValueError) as e:
+        raise UsageError(f"{what} {path}: not readable JSON ({e})") from None
+
+
+# --- HO-3D ------------------------------------------------------------------------------
+def write_ho3d_pred(path, joints, verts) -> None:
+    """``pred.json`` from predictions in hodata's convention (OpenCV, standard joint order,
+    metres), in ``evaluation.txt`` order: converted to OpenGL and the HO-3D joint order."""
+    joints = np.asarray(joints, np.float64)
+    verts = np.asarray(verts, np.float64)
+    if joints.shape[1:] != (21, 3) or verts.shape[1:] != (778, 3) or len(joints) != len(verts):
+        raise ValueError(f"expected (N, 21, 3) joints and (N, 778, 3) vertices, got {joints.shape}, {verts.shape}")
+    to_ho3d = list(conventions.inverse_order(conventions.HO3D_TO_STANDARD))
+    xyz = (joints[:, to_ho3d] @ C.T).round(5).tolist()
+    mesh = (verts @ C.T).round(5).tolist()
+    Path(path).write_text(json.dumps([xyz, mesh]))
+
+
+def evaluate_ho3d(pred, gt_xyz, gt_verts, expected_frames: int | None = HO3D_EVAL_FRAMES) -> dict:
+    """The HO-3D v2 challenge scores (official key names; means in cm, AUC and F as fractions)."""
+    if not (isinstance(pred, list) and len(pred) == 2):
+        raise UsageError("pred.json must be a list [xyz_list, verts_list]")
+    xyz_p, verts_p = pred
+    n = len(gt_xyz)
+    if len(gt_verts) != n or len(xyz_p) != n or len(verts_p) != n:
+        raise UsageError(f"frame counts differ: pred {len(xyz_p)}/{len(verts_p)}, gt {n}/{len(gt_verts)}")
+    if expected_frames is not None and n != expected_frames:
+        raise UsageError(f"HO-3D v2 evaluation has {expected_frames} frames, got {n} (use --frames to override)")
+    if n and np.asarray(verts_p[0]).shape != np.asarray(gt_verts[0]).shape:
+        raise UsageError("predicted meshes do not have the ground truth's 778 vertices; the official evaluator's "
+                         "fallback for that case (mesh scores -1, joint-fit alignment) is not reproduced")
+    err = {k: [] for k in ("xyz", "xyz_pa", "xyz_st", "mesh", "mesh_pa")}
+    fs = {k: [] for k in ("f5", "f15", "f5_al", "f15_al")}
+    for i in range(n):
+        gj, pj = np.asarray(gt_xyz[i], np.float64), np.asarray(xyz_p[i], np.float64)
+        gv, pv = np.asarray(gt_verts[i], np.float64), np.asarray(verts_p[i], np.float64)
+        err["xyz"].append(metrics.point_errors(pj, gj))
+        err["xyz_pa"].append(metrics.point_errors(metrics.procrustes_align(pj, gj), gj))
+        err["xyz_st"].append(metrics.point_errors(metrics.align_scale_translation(pj, gj, HO3D_ROOT, HO3D_SCALE_REF), gj))
+        pv_al = metrics.procrustes_align(pv, gv)  # its own fit, not the joints'
+        err["mesh"].append(metrics.point_errors(pv, gv))
+        err["mesh_pa"].append(metrics.point_errors(pv_al, gv))
+        fs["f5"].append(metrics.fscore(gv, pv, 0.005)[0])
+        fs["f15"].append(metrics.fscore(gv, pv, 0.015)[0])
+        fs["f5_al"].append(metrics.fscore(gv, pv_al, 0.005)[0])
+        fs["f15_al"].append(metrics.fscore(gv, pv_al, 0.015)[0])
+    e = {k: np.asarray(v) for k, v in err.items()}
+    t = HO3D_THRESHOLDS
+    scores = {
+        "xyz_mean3d": 100 * metrics.mean_error(e["xyz"]), "xyz_auc3d": metrics.auc(e["xyz"], t),
+        "xyz_procrustes_al_mean3d": 100 * metrics.mean_error(e["xyz_pa"]),
+        "xyz_procrustes_al_auc3d": metrics.auc(e["xyz_pa"], t),
+        "xyz_scale_trans_al_mean3d": 100 * metrics.mean_error(e["xyz_st"]),
+        "xyz_scale_trans_al_auc3d": metrics.auc(e["xyz_st"], t),
+        "mesh_mean3d": 100 * metrics.mean_error(e["mesh"]), "mesh_auc3d": metrics.auc(e["mesh"], t),
+        "mesh_al_mean3d": 100 * metrics.mean_error(e["mesh_pa"]), "mesh_al_auc3d": metrics.auc(e["mesh_pa"], t),
+        "f_score_5": float(np.mean(fs["f5"])), "f_al_score_5": float(np.mean(fs["f5_al"])),
+        "f_score_15": float(np.mean(fs["f15"])), "f_al_score_15": float(np.mean(fs["f15_al"])),
+    }
+    return scores
+
+
+def ho3d_paper_line(scores: dict) -> str:
+    return (f"HO-3D v2: PA mesh error {10 * scores['mesh_al_mean3d']:.2f} mm, PA joint error "
+            f"{10 * scores['xyz_procrustes_al_mean3d']:.2f} mm, F@5 {100 * scores['f_al_score_5']:.1f} %, "
+            f"F@15 {100 * scores['f_al_score_15']:.1f} %")
+
+
+def write_ho3d_scores(out_dir, scores: dict) -> None:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scores.txt").write_text("".join(f"{k}: {scores[k]:f}\n" for k in HO3D_KEYS))
+    (out / "scores.json").write_text(json.dumps({k: scores[k] for k in HO3D_KEYS}, indent=1) + "\n")
+
+
+def run_ho3d(pred_path, gt_xyz_path, gt_verts_path, out_dir, expected_frames=HO3D_EVAL_FRAMES) -> dict:
+    scores = evaluate_ho3d(_load_json(pred_path, "--pred"), _load_json(gt_xyz_path, "--gt-xyz"),
+                           _load_json(gt_verts_path, "--gt-verts"), expected_frames)
+    write_ho3d_scores(out_dir, scores)
+    return scores
+
+
+# --- DexYCB --------------------------------------------------------------------------------
+def read_dexycb_results(path) -> dict[int, np.ndarray]:
+    """Result file lines: sample index, then 63 numbers (x1,y1,z1 ... x21,y21,z21) in mm."""
+    out = {}
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise UsageError(f"--results {path}: not readable ({e})") from None
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.replace(",", " ").split()
+        try:
+            vals = [float(x) for x in parts]
+        except ValueError:
+            raise UsageError(f"{path}:{n}: non-numeric value") from None
+        if len(vals) != 64 or not float(vals[0]).is_integer():
+            raise UsageError(f"{path}:{n}: expected a sample index and 63 numbers, got {len(vals)} values")
+        out[int(vals[0])] = np.asarray(vals[1:]).reshape(21, 3)
+    return out
+
+
+def dexycb_ground_truth(split_dir) -> dict[int, np.ndarray]:
+    """Sample index (plan_index) -> GT joints in mm, for every sample of a converted DexYCB
+    S0–S3 output that has a hand annotation (the toolkit's GT set)."""
+    import tarfile
+
+    import pyarrow.parquet as pq
+
+    from hodata.npio import npy_load
+
+    d = Path(split_dir)
+    if not (d / "index.parquet").is_file() or not (d / "manifest.json").is_file():
+        raise UsageError(f"--split-dir {d}: not a converted hodata output (no index.parquet / manifest.json)")
+    m = json.loads((d / "manifest.json").read_text())
+    if m.get("dataset") != "dexycb" or m.get("filters", [{}])[1:]:
+        raise UsageError(f"--split-dir {d}: not an unfiltered DexYCB S0–S3 output ({m.get('dataset')} {m.get('preset')})")
+    if m["counts"]["rejected"]:
+        raise UsageError(f"--split-dir {d}: {m['counts']['rejected']} samples were rejected at conversion; the GT "
+                         "set would be incomplete")
+    index = pq.read_table(d / "index.parquet", columns=["key", "plan_index", "has_hand3d"]).to_pylist()
+    wanted = {r["key"]: r["plan_index"] for r in index if r["has_hand3d"]}
+    gt = {}
+    for shard in m["shards"]:
+        with tarfile.open(d / shard["name"]) as tf:
+            for member in tf:
+                key, _, field = member.name.partition(".")
+                if field == "joints3d.npy" and key in wanted:
+                    gt[wanted[key]] = npy_load(tf.extractfile(member).read()).astype(np.float64) * 1000.0
+    return gt
+
+
+def evaluate_dexycb(results: dict[int, np.ndarray], gt: dict[int, np.ndarray]) -> dict:
+    missing = sorted(set(gt) - set(results))
+    if missing:
+        raise UsageError(f"results lack {len(missing)} annotated samples (first: {missing[:5]})")
+    idx = sorted(gt)
+    P = np.stack([results[i] for i in idx])
+    G = np.stack([gt[i] for i in idx])
+    t = DEXYCB_THRESHOLDS_MM
+    errs = {"absolute": metrics.point_errors(P, G), "root_relative": metrics.root_relative_errors(P, G),
+            "procrustes": np.stack([metrics.point_errors(metrics.procrustes_align(p, g), g) for p, g in zip(P, G)])}
+    out = {"samples": len(idx)}
+    for k, e in errs.items():
+        out[f"{k}_mpjpe_mm"] = metrics.mean_error(e)
+        out[f"{k}_auc"] = metrics.auc(e, t)
+        out[f"{k}_pck"] = metrics.pck(e, t).mean(0).tolist()
+    out["thresholds_mm"] = t.tolist()
+    return out

@@ -1,0 +1,146 @@
+"""Metrics and evaluators against hand-computed and closed-form values."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import one_line_error, run_hodata
+from hodata import evaluation, metrics
+
+HO3D_TO_CANON = [0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20]
+
+
+def _random_rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def test_procrustes_removes_rotation_scale_translation_and_reflection():
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(21, 3))
+    R = _random_rotation(rng)
+    for M in (R, R @ np.diag([1, 1, -1])):  # the second is a reflection: the evaluators allow it
+        pred = 1.7 * gt @ M.T + [0.3, -0.1, 2.0]
+        np.testing.assert_allclose(metrics.procrustes_align(pred, gt), gt, atol=1e-6)
+    st = metrics.align_scale_translation(3.0 * gt + 1.0, gt, 0, 9)
+    np.testing.assert_allclose(st, gt, atol=1e-9)
+
+
+def test_fscore_uses_strict_less_than():
+    gt = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    pred = np.array([[0.0, 0, 0.25], [1.0, 0, 0.5]])
+    f, p, r = metrics.fscore(gt, pred, 0.5)  # the 0.5 distance is not < 0.5
+    assert (p, r, f) == (0.5, 0.5, 0.5)
+    assert metrics.fscore(gt, pred, 0.5000001)[0] == 1.0
+    assert metrics.fscore(gt, gt + 10, 0.5)[0] == 0.0
+
+
+def test_pck_includes_the_threshold_and_auc_by_hand():
+    t = np.array([0.0, 1.0, 2.0])
+    e = np.array([[1.0], [3.0]])  # one keypoint, two samples
+    np.testing.assert_array_equal(metrics.pck(e, t), [[0.0, 0.5, 0.5]])
+    assert metrics.auc(e, t) == pytest.approx(((0 + 0.5) / 2 + (0.5 + 0.5) / 2) / 2)
+    assert metrics.auc(np.zeros((4, 21)), np.linspace(0, 0.05, 100)) == 1.0
+
+
+def test_chamfer_by_hand():
+    c = metrics.chamfer(np.array([[0.0, 0, 0]]), np.array([[0.001, 0, 0], [0.002, 0, 0]]))
+    assert c["squared_mm2"] == pytest.approx((1 + 4) / 2 + 1)
+    assert c["mm"] == pytest.approx(1.5 + 1)
+
+
+def _sphere(r, centre, subdiv=4):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdiv, radius=r)
+    return np.asarray(m.vertices) + centre, np.asarray(m.faces)
+
+
+def test_two_spheres_penetration_and_lens_volume():
+    r1, r2, d = 0.03, 0.04, 0.05
+    hv, hf = _sphere(r1, np.zeros(3))
+    u = hv[0] / np.linalg.norm(hv[0])  # put the object's centre on the line through a hand vertex
+    ov, of = _sphere(r2, u * d)
+    depth = metrics.max_penetration_depth(hv, hf, ov, of)
+    assert depth == pytest.approx(r1 + r2 - d, abs=2e-4)  # the deepest hand vertex lies on that line
+    lens = np.pi * (r1 + r2 - d) ** 2 * (d ** 2 + 2 * d * r2 - 3 * r2 ** 2 + 2 * d * r1 + 6 * r1 * r2 - 3 * r1 ** 2) / (12 * d)
+    vol = metrics.intersection_volume(hv, hf, ov, of, pitch=0.002)
+    assert vol == pytest.approx(lens, rel=0.05)  # voxels and an inscribed polyhedron: a few per cent
+    far_v, far_f = _sphere(r2, u * 0.2)
+    assert metrics.max_penetration_depth(hv, hf, far_v, far_f) == 0.0
+    assert metrics.intersection_volume(hv, hf, far_v, far_f) == 0.0
+
+
+def _gt(n, rng):
+    xyz = [rng.normal(0, 0.05, (21, 3)) + [0, 0, -0.5] for _ in range(n)]
+    verts = [rng.normal(0, 0.05, (778, 3)) + [0, 0, -0.5] for _ in range(n)]
+    return xyz, verts
+
+
+def test_ho3d_scores_end_to_end(tmp_path):
+    rng = np.random.default_rng(5)
+    n = 6
+    gx, gv = _gt(n, rng)
+    # Predictions: similarity (with a reflection for one frame) of the GT, so every aligned score is perfect.
+    px, pv, raw_err = [], [], []
+    for i in range(n):
+        M = _random_rotation(rng) @ (np.diag([1, -1, 1]) if i == 0 else np.eye(3))
+        s, t = rng.uniform(0.8, 1.2), rng.normal(0, 0.02, 3)
+        px.append((s * gx[i] @ M.T + t).tolist())
+        pv.append((s * gv[i] @ M.T + t).tolist())
+    for name, data in (("pred.json", [px, pv]), ("xyz.json", [g.tolist() for g in gx]), ("verts.json", [g.tolist() for g in gv])):
+        (tmp_path / name).write_text(json.dumps(data))
+    out = tmp_path / "scores"
+    p = run_hodata("eval", "ho3d", "--pred", tmp_path / "pred.json", "--gt-xyz", tmp_path / "xyz.json",
+                   "--gt-verts", tmp_path / "verts.json", "--out", out, "--frames", n, check=0)
+    assert "PA mesh error" in p.stdout
+    scores = json.loads((out / "scores.json").read_text())
+    assert list(scores) == list(evaluation.HO3D_KEYS)
+    assert scores["xyz_procrustes_al_mean3d"] == pytest.approx(0, abs=1e-6)
+    assert scores["mesh_al_mean3d"] == pytest.approx(0, abs=1e-6)
+    assert scores["f_al_score_5"] == 1.0 and scores["f_al_score_15"] == 1.0
+    # Unaligned joint error by hand: per keypoint mean over frames, then mean; in cm.
+    e = np.array([np.linalg.norm(np.array(px[i]) - gx[i], axis=1) for i in range(n)])
+    assert scores["xyz_mean3d"] == pytest.approx(100 * e.mean(0).mean(), rel=1e-9)
+    lines = (out / "scores.txt").read_text().splitlines()
+    assert [line.split(":")[0] for line in lines] == list(evaluation.HO3D_KEYS)
+    bad = run_hodata("eval", "ho3d", "--pred", tmp_path / "pred.json", "--gt-xyz", tmp_path / "xyz.json",
+                     "--gt-verts", tmp_path / "verts.json", "--out", out, check=2)
+    assert "11524" in one_line_error(bad)
+
+
+def test_pred_json_writer_round_trip(tmp_path):
+    rng = np.random.default_rng(6)
+    joints = rng.normal(0, 0.05, (3, 21, 3)) + [0, 0, 0.5]   # hodata convention: OpenCV, standard order
+    verts = rng.normal(0, 0.05, (3, 778, 3)) + [0, 0, 0.5]
+    evaluation.write_ho3d_pred(tmp_path / "pred.json", joints, verts)
+    xyz, mesh = json.loads((tmp_path / "pred.json").read_text())
+    xyz, mesh = np.array(xyz), np.array(mesh)
+    assert (xyz[..., 2] < 0).all()  # OpenGL: in front means negative z
+    np.testing.assert_allclose((xyz * [1, -1, -1])[:, HO3D_TO_CANON], joints, atol=1e-5)
+    np.testing.assert_allclose(mesh * [1, -1, -1], verts, atol=1e-5)
+
+
+def test_dexycb_hand_pose_protocol(dex_tree, tmp_path):
+    out = tmp_path / "s0val"
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", out,
+               "--no-progress", "--workers", "2", check=0)
+    gt = evaluation.dexycb_ground_truth(out)
+    assert gt and len(gt) < 160  # unannotated frames are not in the GT set
+    lines = [",".join([str(i)] + [f"{x:.6f}" for x in (g + [10.0, 0, 0]).reshape(-1)]) for i, g in sorted(gt.items())]
+    (tmp_path / "res.txt").write_text("\n".join(lines) + "\n")
+    p = run_hodata("eval", "dexycb", "--results", tmp_path / "res.txt", "--split-dir", out, "--out", tmp_path / "o",
+                   check=0)
+    res = json.loads((tmp_path / "o" / "dexycb_hpe.json").read_text())
+    assert res["absolute_mpjpe_mm"] == pytest.approx(10.0, abs=1e-4)
+    assert res["root_relative_mpjpe_mm"] == pytest.approx(0.0, abs=1e-4)
+    assert res["procrustes_mpjpe_mm"] == pytest.approx(0.0, abs=1e-3)
+    t = np.linspace(0, 50, 100)
+    curve = (t >= 10.0 - 1e-6).astype(float)  # every error is 10 mm
+    assert res["absolute_auc"] == pytest.approx(np.trapezoid(curve, t) / 50, abs=1e-6)
+    assert "absolute" in p.stdout
+    (tmp_path / "short.txt").write_text("\n".join(lines[1:]) + "\n")
+    bad = run_hodata("eval", "dexycb", "--results", tmp_path / "short.txt", "--split-dir", out, check=2)
+    assert "lack 1" in one_line_error(bad)
