@@ -156,6 +156,34 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_stats(args) -> int:
+    from hodata.report import build_report
+
+    doc = build_report(args.dirs, args.out)
+    for o in doc["outputs"]:
+        print(f"{o['label']}: {o['samples']} samples, {o['shards']['count']} shards")
+    print(f"report: {Path(args.out) / 'report.html'} ({len(doc['plots'])} plots; numbers in stats.json)")
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    from hodata.visualize import inspect
+
+    if args.key is None and args.index is None and not args.grid:
+        raise UsageError("inspect needs --key KEY, --index I or --grid N")
+    if not Path(args.dir).is_dir():
+        raise UsageError(f"{args.dir}: not a directory")
+    print(inspect(args.dir, args.out, key=args.key, index=args.index, grid=args.grid, seed=args.seed))
+    return 0
+
+
+def cmd_card(args) -> int:
+    from hodata.cards import fill_card
+
+    print(fill_card(args.dir, template=args.template, dest=args.out))
+    return 0
+
+
 def cmd_demo(args) -> int:
     from hodata.demo import run_demo
 
@@ -195,6 +223,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--split-dir", type=Path, help="dexycb: the converted output of the evaluated split (s0-test, ...)")
     e.add_argument("--out", type=Path, help="folder for scores.txt / scores.json (ho3d) or dexycb_hpe.json")
     e.set_defaults(func=cmd_eval)
+    st = sub.add_parser("stats", help="statistics report (HTML, PNG plots, stats.json) of one or more outputs")
+    st.add_argument("dirs", nargs="+", type=Path)
+    st.add_argument("--out", required=True, type=Path, help="report folder")
+    st.set_defaults(func=cmd_stats)
+    ins = sub.add_parser("inspect", help="draw a sample with its projected joints, object points and crop box")
+    ins.add_argument("dir", type=Path)
+    ins.add_argument("--key")
+    ins.add_argument("--index", type=int)
+    ins.add_argument("--grid", type=int, help="a grid of N random samples")
+    ins.add_argument("--seed", type=int, default=0)
+    ins.add_argument("--out", required=True, type=Path, help="picture file (.png)")
+    ins.set_defaults(func=cmd_inspect)
+    cd = sub.add_parser("card", help="write the dataset card with this output's generated counts block")
+    cd.add_argument("dir", type=Path)
+    cd.add_argument("--template", type=Path, help="card template (default: data_cards/<dataset>.md)")
+    cd.add_argument("--out", type=Path, help="destination (default: DIR/README.md)")
+    cd.set_defaults(func=cmd_card)
     d = sub.add_parser("demo", help="generate sample data, convert it, verify it, print the summary")
     d.add_argument("--out", default="demo_out", help="working directory (default ./demo_out)")
     d.add_argument("--workers", type=int, default=2)

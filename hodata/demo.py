@@ -22,6 +22,8 @@ def run_demo(out: Path, workers: int = 2) -> int:
         ["convert", "--dataset", "dexycb", "--root", str(tree), "--split", "minus-train", "--out",
          str(out / "minus-train"), "--shard-size", "200", "--workers", str(workers)],
         ["verify", str(out / "minus-train")],
+        ["stats", str(out / "s0-train"), str(out / "minus-train"), "--out", str(out / "report")],
+        ["inspect", str(out / "s0-train"), "--grid", "6", "--out", str(out / "inspect.png")],
     ]
     for argv in steps:
         print(f"[demo] hodata {' '.join(argv)}")
@@ -36,5 +38,6 @@ def run_demo(out: Path, workers: int = 2) -> int:
         funnel = " -> ".join(f"{f['stage']} {f['count']}" for f in m["filters"])
         print(f"[demo] {name}: {m['counts']['written']} samples, {m['num_shards']} shards, "
               f"{m['counts']['rejected']} rejected; funnel: {funnel}")
-    print(f"[demo] done: outputs in {out}/s0-train and {out}/minus-train")
+    print(f"[demo] done: outputs in {out}/s0-train and {out}/minus-train, report {out}/report/report.html, "
+          f"picture {out}/inspect.png")
     return 0

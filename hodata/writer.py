@@ -502,6 +502,7 @@ def _finalise(out: Path, source: Source, preset: str, opts: ConvertOptions, plan
                         "missing": "NaN arrays; flags in meta.json"},
         "fields": {f.name: {"shape": list(f.shape), "dtype": "float32", "unit": f.unit, "description": f.description}
                    for f in schema.ARRAY_FIELDS},
+        "id_columns": dict(source.id_columns), "index_columns": dict(source.index_columns),
         "filters": funnel, "counts": counts, "warnings": source.warnings,
         "objects": {"file": objects_mod.TABLE_FILE, "count": len(tinfo.get("objects", {})),
                     "surface_points": tinfo.get("surface_points"), "failed": tinfo.get("failed", {})},

@@ -1,0 +1,247 @@
+"""``hodata stats``: dataset statistics from outputs' ``index.parquet`` and ``manifest.json``
+only (never the tars, so it is quick on the full datasets).
+
+Writes ``stats.json`` (every number shown), one PNG per plot and a self-contained
+``report.html`` (plots embedded as data URIs). Several outputs are shown side by side.
+Dataset-agnostic: categorical columns are the output's identifier columns plus side and object.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from hodata import schema
+from hodata.errors import UsageError
+
+# Categorical columns with at most this many values get a bar plot (all go into stats.json).
+MAX_BAR_CATEGORIES = 60
+HISTOGRAMS = {  # name: (column or derived, unit, bin edges)
+    "hand_obj_dist_mm": ("hand–object minimum distance (joints to object vertices)", "mm", np.linspace(0, 100, 51)),
+    "wrist_z": ("hand depth (z of the wrist)", "m", np.linspace(0, 2.0, 41)),
+    "hand_box_px": ("2D hand box size (longer side)", "px", np.linspace(0, 800, 41)),
+    "joints_in_image": ("joints inside the image", "joints", np.arange(-0.5, 22, 1.0)),
+    "image_kb": ("image bytes per sample", "kB", None),
+}
+
+
+def _load(out: Path) -> tuple[dict, dict]:
+    out = Path(out)
+    if not (out / "manifest.json").is_file() or not (out / "index.parquet").is_file():
+        raise UsageError(f"{out}: not a converted hodata output (needs manifest.json and index.parquet)")
+    manifest = json.loads((out / "manifest.json").read_text())
+    cols = pq.read_table(out / "index.parquet").to_pydict()
+    return manifest, cols
+
+
+def _label(manifest: dict, out: Path) -> str:
+    return f"{manifest.get('dataset')} {manifest.get('preset')}" if manifest.get("preset") else str(out)
+
+
+def _counts(values) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        k = "" if v is None else str(v)
+        out[k] = out.get(k, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _hist(values, edges) -> dict:
+    a = np.asarray([v for v in values if v is not None], dtype=np.float64)
+    a = a[np.isfinite(a)]
+    if edges is None:
+        hi = float(a.max()) if len(a) else 1.0
+        edges = np.linspace(0, hi * 1.0001 + 1e-9, 41)
+    counts, _ = np.histogram(np.clip(a, edges[0], edges[-1]), bins=edges)
+    return {"edges": [float(e) for e in edges], "counts": [int(c) for c in counts], "n": int(len(a)),
+            "mean": float(a.mean()) if len(a) else None, "median": float(np.median(a)) if len(a) else None,
+            "min": float(a.min()) if len(a) else None, "max": float(a.max()) if len(a) else None}
+
+
+def output_stats(out: Path) -> dict:
+    """Every number of one output's report."""
+    manifest, cols = _load(out)
+    n = len(cols.get("key", []))
+    if "id_columns" in manifest:
+        typed = {**manifest["id_columns"], **manifest.get("index_columns", {})}
+        id_cols = [c for c, t in typed.items() if t == "string"]
+    else:  # an output written before manifests named their columns
+        id_cols = [c for c in cols if c not in schema.SUMMARY_COLUMNS
+                   and c not in ("key", "plan_index", "source_index", "shard")]
+    categorical = [c for c in id_cols if c in cols and c != "frame"]
+    for c in ("object_id", "side"):
+        if c in cols and c not in categorical:
+            categorical.append(c)
+    counts = {c: _counts(cols[c]) for c in categorical}
+    flags = {f: (sum(bool(v) for v in cols[f]) / n if n else 0.0) for f in schema.FLAGS if f in cols}
+    derived = {
+        "hand_obj_dist_mm": cols.get("hand_obj_dist_mm", []),
+        "wrist_z": cols.get("wrist_z", []),
+        "hand_box_px": [None if w is None or h is None else max(w, h)
+                        for w, h in zip(cols.get("hand_bbox_w", []), cols.get("hand_bbox_h", []))],
+        "joints_in_image": [v if has else None for v, has in zip(cols.get("joints_in_image", []),
+                                                                  cols.get("has_hand2d", []))],
+        "image_kb": [None if b is None else b / 1000.0 for b in cols.get("image_bytes", [])],
+    }
+    hists = {k: _hist(v, HISTOGRAMS[k][2]) for k, v in derived.items()}
+    shards = manifest.get("shards", [])
+    total_bytes = sum(s["bytes"] for s in shards)
+    return {
+        "dir": str(out), "label": _label(manifest, Path(out)), "dataset": manifest.get("dataset"),
+        "preset": manifest.get("preset"), "official_size": manifest.get("official_size"),
+        "samples": n, "counts_summary": manifest.get("counts", {}), "funnel": manifest.get("filters", []),
+        "counts": counts, "flags": flags, "histograms": hists,
+        "shards": {"count": len(shards), "samples": [s["samples"] for s in shards],
+                   "bytes": [s["bytes"] for s in shards], "total_bytes": total_bytes,
+                   "bytes_per_sample": (total_bytes / n) if n else None},
+    }
+
+
+# --- plots ----------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    # Fixed metadata so the same stats give the same PNG bytes.
+    fig.savefig(path, dpi=90, bbox_inches="tight", metadata={"Software": None})
+    _plt().close(fig)
+    return path
+
+
+def _grouped_bars(ax, categories, series: dict[str, list[float]]):
+    width = 0.8 / max(1, len(series))
+    x = np.arange(len(categories))
+    for i, (label, vals) in enumerate(series.items()):
+        ax.bar(x + i * width - 0.4 + width / 2, vals, width, label=label)
+    ax.set_xticks(x)
+    ax.set_xticklabels(categories, rotation=60, ha="right", fontsize=7)
+    if len(series) > 1:
+        ax.legend(fontsize=7)
+
+
+def make_plots(stats: list[dict], out_dir: Path) -> dict[str, Path]:
+    plt = _plt()
+    plots: dict[str, Path] = {}
+    labels = [s["label"] for s in stats]
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.bar(labels, [s["samples"] for s in stats], color="tab:blue")
+    ax.set_ylabel("samples")
+    ax.set_title("samples per output")
+    ax.tick_params(axis="x", labelrotation=30, labelsize=7)
+    plots["samples"] = _save(fig, out_dir / "samples.png")
+
+    stages = []
+    for s in stats:
+        for f in s["funnel"]:
+            if f["stage"] not in stages:
+                stages.append(f["stage"])
+    fig, ax = plt.subplots(figsize=(6, 3))
+    _grouped_bars(ax, stages, {s["label"]: [next((f["count"] for f in s["funnel"] if f["stage"] == st), 0)
+                                            for st in stages] for s in stats})
+    ax.set_ylabel("samples after the stage")
+    ax.set_title("filter funnel")
+    plots["funnel"] = _save(fig, out_dir / "funnel.png")
+
+    flags = list(schema.FLAGS)
+    fig, ax = plt.subplots(figsize=(6, 3))
+    _grouped_bars(ax, flags, {s["label"]: [s["flags"].get(f, 0.0) for f in flags] for s in stats})
+    ax.set_ylim(0, 1.05)
+    ax.set_title("annotation validity rates")
+    plots["validity"] = _save(fig, out_dir / "validity.png")
+
+    for name, (title, unit, _) in HISTOGRAMS.items():
+        fig, ax = plt.subplots(figsize=(6, 3))
+        for s in stats:
+            h = s["histograms"][name]
+            if h["n"]:
+                e = np.asarray(h["edges"])
+                c = np.asarray(h["counts"], float) / h["n"]
+                ax.step(e[:-1], c, where="post", label=s["label"])
+        ax.set_xlabel(unit)
+        ax.set_ylabel("fraction of samples")
+        ax.set_title(title)
+        if len(stats) > 1:
+            ax.legend(fontsize=7)
+        plots[name] = _save(fig, out_dir / f"{name}.png")
+
+    columns = []
+    for s in stats:
+        for c, vals in s["counts"].items():
+            if c not in columns and len(vals) <= MAX_BAR_CATEGORIES:
+                columns.append(c)
+    for c in columns:
+        cats = sorted({k for s in stats for k in s["counts"].get(c, {})})
+        if len(cats) > MAX_BAR_CATEGORIES:
+            continue
+        fig, ax = plt.subplots(figsize=(max(6, 0.18 * len(cats)), 3))
+        _grouped_bars(ax, cats, {s["label"]: [s["counts"].get(c, {}).get(k, 0) for k in cats] for s in stats})
+        ax.set_ylabel("samples")
+        ax.set_title(f"samples per {c}")
+        plots[f"per_{c}"] = _save(fig, out_dir / f"per_{c}.png")
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+    for s in stats:
+        axes[0].plot(s["shards"]["samples"], marker=".", label=s["label"])
+        axes[1].plot(np.asarray(s["shards"]["bytes"]) / 1e6, marker=".", label=s["label"])
+    axes[0].set_title("samples per shard")
+    axes[1].set_title("MB per shard")
+    axes[0].set_xlabel("shard")
+    axes[1].set_xlabel("shard")
+    plots["shards"] = _save(fig, out_dir / "shards.png")
+    return plots
+
+
+def _html(stats: list[dict], plots: dict[str, Path]) -> str:
+    rows = []
+    for s in stats:
+        c = s["counts_summary"]
+        bps = s["shards"]["bytes_per_sample"]
+        rows.append("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in (
+            s["label"], s["samples"], s["official_size"] or "–", c.get("rejected", 0), s["shards"]["count"],
+            f"{s['shards']['total_bytes'] / 1e6:.1f}", f"{bps / 1000:.1f}" if bps else "–")) + "</tr>")
+    funnel = []
+    for s in stats:
+        stages = " → ".join(f"{html.escape(f['stage'])} {f['count']:,}" for f in s["funnel"])
+        funnel.append(f"<li><b>{html.escape(s['label'])}</b>: {stages}</li>")
+    imgs = []
+    for name, path in plots.items():
+        data = base64.b64encode(Path(path).read_bytes()).decode()
+        imgs.append(f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
+                    f"<figcaption>{html.escape(name)}</figcaption></figure>")
+    return ("<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>hodata statistics</title>"
+            "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
+            "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}figure{display:inline-block;margin:8px}"
+            "img{max-width:620px}</style></head><body>\n<h1>hodata dataset statistics</h1>\n"
+            "<table><tr><th>output</th><th>samples</th><th>official size</th><th>rejected</th><th>shards</th>"
+            "<th>MB</th><th>kB / sample</th></tr>\n" + "\n".join(rows) + "</table>\n"
+            "<h2>Filter funnel</h2><ul>" + "".join(funnel) + "</ul>\n<h2>Plots</h2>\n" + "\n".join(imgs) +
+            "\n<p>Every number is in stats.json next to this file.</p></body></html>\n")
+
+
+def build_report(dirs, out_dir) -> dict:
+    """Statistics of one or more outputs into ``out_dir``; returns the stats dict."""
+    if not dirs:
+        raise UsageError("stats: give at least one output directory")
+    stats = [output_stats(Path(d)) for d in dirs]
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out {out}: not writable ({e.strerror})") from None
+    plots = make_plots(stats, out)
+    doc = {"outputs": stats, "plots": {k: p.name for k, p in plots.items()}}
+    (out / "stats.json").write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    (out / "report.html").write_text(_html(stats, plots))
+    return doc

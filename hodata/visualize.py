@@ -1,0 +1,108 @@
+"""``hodata inspect``: draw a converted sample — the image, the projected 21-joint skeleton, the
+projected object surface points and the hand crop box — the visual check of a converter's
+conventions (a wrong frame or joint order is obvious at a glance)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from hodata import geometry, images, objects as objects_mod, schema
+from hodata.conventions import BONES
+from hodata.errors import UsageError
+from hodata.verify import iter_tar_samples
+
+JOINT_COLOUR = (0, 255, 255)  # BGR yellow: the joint dots (drawn last, so their pixels are exact)
+OBJECT_COLOUR = (255, 128, 0)
+CROP_COLOUR = (0, 200, 0)
+FINGER_COLOURS = [(60, 60, 255), (60, 200, 60), (255, 80, 80), (200, 60, 200), (0, 160, 255)]
+JOINT_RADIUS = 3
+
+
+def _index(out: Path) -> list[dict]:
+    if not (out / "index.parquet").is_file():
+        raise UsageError(f"{out}: not a converted hodata output (no index.parquet)")
+    return pq.read_table(out / "index.parquet", columns=["key", "shard"]).to_pylist()
+
+
+def read_sample(out, key: str | None = None, index: int | None = None) -> schema.Sample:
+    """One sample of an output, by key or by its position in ``index.parquet``."""
+    out = Path(out)
+    rows = _index(out)
+    if key is None:
+        if index is None or not 0 <= index < len(rows):
+            raise UsageError(f"--index {index}: out of range (0..{len(rows) - 1})")
+        row = rows[index]
+    else:
+        row = next((r for r in rows if r["key"] == key), None)
+        if row is None:
+            raise UsageError(f"--key {key}: not in {out}/index.parquet")
+    for k, fields in iter_tar_samples(out / row["shard"]):
+        if k == row["key"]:
+            return schema.decode(fields)
+    raise UsageError(f"{row['key']}: listed in the index but not found in {row['shard']}")
+
+
+def draw(sample: schema.Sample, objects=None) -> np.ndarray:
+    """BGR image with the overlays (same size as the stored image)."""
+    img = images.decode(sample.image, cv2.IMREAD_COLOR).copy()
+    a = sample.arrays
+    K = a["intrinsics"].astype(np.float64)
+    h, w = img.shape[:2]
+    if objects is not None and sample.flags["has_obj_pose"] and sample.object_id in objects:
+        pts = geometry.transform_points(a["obj_pose"], objects.get(sample.object_id)[2])
+        pts = pts[pts[:, 2] > 1e-6]
+        for u, v in np.round(geometry.project(pts, K)).astype(int):
+            if 0 <= u < w and 0 <= v < h:
+                img[v, u] = OBJECT_COLOUR
+    box = a["hand_bbox"]
+    if np.isfinite(box).all():
+        x0, y0, x1, y1 = np.round(geometry.crop_box(box)).astype(int)
+        cv2.rectangle(img, (x0, y0), (x1, y1), CROP_COLOUR, 2)
+    j3 = a["joints3d"].astype(np.float64)
+    uv = geometry.project(j3, K) if np.isfinite(j3).all() else a["joints2d"].astype(np.float64)
+    if np.isfinite(uv).all() and np.abs(uv).max() < 1e6:
+        p = np.round(uv).astype(int)
+        for b, (i, j) in enumerate(BONES):
+            cv2.line(img, tuple(p[i]), tuple(p[j]), FINGER_COLOURS[b // 4], 2, cv2.LINE_AA)
+        for q in p:
+            cv2.circle(img, tuple(q), JOINT_RADIUS, JOINT_COLOUR, -1)
+    label = f"{sample.key}  {sample.side}  {sample.object_id}"
+    cv2.putText(img, label[:90], (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def _objects(out: Path):
+    return objects_mod.ObjectTable.load(out) if (out / objects_mod.TABLE_FILE).is_file() else None
+
+
+def inspect(out, dest, key=None, index=None, grid: int | None = None, seed: int = 0, tile_width: int = 320) -> Path:
+    """Write the picture of one sample, or a grid of ``grid`` random samples, to ``dest``."""
+    out, dest = Path(out), Path(dest)
+    objs = _objects(out)
+    if grid:
+        rows = _index(out)
+        rng = np.random.default_rng(seed)
+        picks = sorted(rng.choice(len(rows), size=min(grid, len(rows)), replace=False).tolist())
+        tiles = []
+        for i in picks:
+            im = draw(read_sample(out, index=i), objs)
+            th = round(im.shape[0] * tile_width / im.shape[1])
+            tiles.append(cv2.resize(im, (tile_width, th), interpolation=cv2.INTER_AREA))
+        cols = int(np.ceil(np.sqrt(len(tiles))))
+        th = max(t.shape[0] for t in tiles)
+        canvas = np.zeros((th * int(np.ceil(len(tiles) / cols)), tile_width * cols, 3), np.uint8)
+        for n, t in enumerate(tiles):
+            r, c = divmod(n, cols)
+            canvas[r * th:r * th + t.shape[0], c * tile_width:(c + 1) * tile_width] = t
+        picture = canvas
+    else:
+        picture = draw(read_sample(out, key=key, index=index), objs)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(dest), picture):
+        raise UsageError(f"--out {dest}: cannot write an image there (use .png or .jpg)")
+    return dest
+
