@@ -80,10 +80,11 @@ def box_from_points(points2d) -> np.ndarray:
     return np.array([p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()])
 
 
-def crop_box(hand_bbox, scale: float = 1.5) -> np.ndarray:
-    """Square crop [x0, y0, x1, y1] centred on a hand box, side = ``scale`` x its longer side.
-    The one definition of the hand crop (the loader crops with it, ``hodata inspect`` draws it)."""
+def crop_box(hand_bbox, scale: float = 2.2) -> np.ndarray:
+    """Square crop [x0, y0, x1, y1] centred on the integer centre of a hand box, side = ``scale``
+    x its longer side (the ObMan training code's crop). The one definition of the hand crop: the
+    loader crops with it and ``hodata inspect`` draws it."""
     b = np.asarray(hand_bbox, dtype=np.float64)
-    c = (b[:2] + b[2:]) / 2
+    c = np.floor((b[:2] + b[2:]) / 2)
     half = scale * max(b[2] - b[0], b[3] - b[1]) / 2
     return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])

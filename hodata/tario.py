@@ -73,3 +73,46 @@ class ShardTarWriter:
         end += -(self.offset + end) % RECORD
         self.f.write(b"\0" * end)
         self.offset += end
+
+
+class TarFormatError(ValueError):
+    """A tar the fast reader cannot read: damaged, truncated, or using headers it does not know."""
+
+
+class UnsupportedHeader(TarFormatError):
+    """A valid header type the fast reader leaves to ``tarfile`` (PAX, GNU long names)."""
+
+
+def iter_members(f):
+    """(name, bytes) of the regular files of a ustar stream, in order — the reading counterpart
+    of ``ShardTarWriter``, several times faster than ``tarfile`` at 12 small members per sample.
+    Raises TarFormatError on a bad checksum or truncation, UnsupportedHeader on PAX/GNU headers."""
+    while True:
+        hdr = f.read(BLOCK)
+        if hdr == b"\0" * BLOCK:
+            return
+        if len(hdr) < BLOCK:
+            raise TarFormatError("unexpected end of data (truncated header or no end-of-archive marker)")
+        try:
+            stored = int(hdr[148:156].strip(b" \0") or b"0", 8)
+            size = int(hdr[124:136].strip(b" \0") or b"0", 8)
+        except ValueError:
+            raise TarFormatError("corrupt header (non-octal fields)") from None
+        if stored != sum(hdr[:148]) + 256 + sum(hdr[156:]):
+            raise TarFormatError("corrupt header (bad checksum)")
+        kind = hdr[156:157]
+        if kind in (b"x", b"g", b"L", b"K"):
+            raise UnsupportedHeader(f"header type {kind!r}")
+        name = hdr[:100].split(b"\0", 1)[0]
+        if hdr[257:262] == b"ustar":
+            prefix = hdr[345:500].split(b"\0", 1)[0]
+            if prefix:
+                name = prefix + b"/" + name
+        data = f.read(size)
+        if len(data) < size:
+            raise TarFormatError("unexpected end of data (truncated member)")
+        pad = -size % BLOCK
+        if pad and len(f.read(pad)) < pad:
+            raise TarFormatError("unexpected end of data (truncated padding)")
+        if kind in (b"0", b"\0", b"7"):
+            yield name.decode("utf-8"), data

@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 
 from hodata import images, schema
 from hodata.errors import SampleError, UsageError
+from hodata.tario import TarFormatError, UnsupportedHeader, iter_members
 from hodata.writer import INDEX, MANIFEST
 
 
@@ -47,24 +48,49 @@ def _sha256(path: Path) -> str:
 
 
 def iter_tar_samples(path: Path):
-    """Yield (key, {field: bytes}) in tar order, grouping members by key (WebDataset's rule)."""
-    key, fields = None, {}
+    """Yield (key, {field: bytes}) in tar order, grouping members by key (WebDataset's rule).
+
+    hodata's own ustar shards are read by the fast reader; other tars (PAX, GNU headers) by
+    ``tarfile``. Raises SampleError for a duplicate member, TarFormatError / tarfile errors for
+    a damaged shard."""
+    done = 0
+    try:
+        for item in _group(_fast_members(path)):
+            yield item
+            done += 1
+    except UnsupportedHeader:
+        # A PAX/GNU header (e.g. a very long key): read the shard with tarfile from there on.
+        for n, item in enumerate(_group(_tarfile_members(path))):
+            if n >= done:
+                yield item
+
+
+def _fast_members(path: Path):
+    with open(path, "rb", buffering=1 << 20) as f:
+        yield from iter_members(f)
+
+
+def _tarfile_members(path: Path):
     with tarfile.open(path, "r|") as tf:
         for m in tf:
-            if not m.isfile():
-                continue
-            base = m.name.rsplit("/", 1)[-1]
-            prefix = m.name[: len(m.name) - len(base)]
-            k, _, suffix = base.partition(".")
-            k = prefix + k
-            data = tf.extractfile(m).read()
-            if k != key:
-                if key is not None:
-                    yield key, fields
-                key, fields = k, {}
-            if suffix.lower() in fields:
-                raise SampleError(f"duplicate member {m.name}")
-            fields[suffix.lower()] = data
+            if m.isfile():
+                yield m.name, tf.extractfile(m).read()
+
+
+def _group(members):
+    key, fields = None, {}
+    for name, data in members:
+        base = name.rsplit("/", 1)[-1]
+        prefix = name[: len(name) - len(base)]
+        k, _, suffix = base.partition(".")
+        k = prefix + k
+        if k != key:
+            if key is not None:
+                yield key, fields
+            key, fields = k, {}
+        if suffix.lower() in fields:
+            raise SampleError(f"duplicate member {name}")
+        fields[suffix.lower()] = data
     if key is not None:
         yield key, fields
 
@@ -137,7 +163,7 @@ def verify(out: Path, decode_images: bool = True) -> Report:
                             images.decode(s.extras[e])
                 except SampleError as e:
                     rep.problems.append(f"{where}: {e}")
-        except (tarfile.TarError, OSError, EOFError) as e:
+        except (tarfile.TarError, TarFormatError, OSError, EOFError) as e:
             rep.problems.append(f"{sh['name']}: unreadable tar after {len(keys)} samples ({type(e).__name__}: {e})")
         except SampleError as e:
             rep.problems.append(f"{sh['name']}: {e}")

@@ -1,0 +1,158 @@
+"""Training-loader throughput: per-file loading vs hodata's streaming loader vs the decode limit.
+
+    python benchmarks/bench_loader.py [--frames 7] [--workers 2] [--work DIR]
+
+On one generated DexYCB tree (subject 01, 100 sequences x 8 cameras x F frames, 640x480 JPEGs;
+F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
+
+(a) naive per-file map-style loader, as the dataset toolkits do it: per sample open the JPEG,
+    the labels npz and the sequence's meta.yml and the camera's intrinsics yml, then the same
+    crop (2.2 x the joint box) and resize to 256x256;
+(b) hodata's streaming loader over the shards (train mode, augmentation off so the work per
+    sample is the same crop + resize);
+(c) the decode limit: decoding the same JPEG bytes in a tight loop with the same decoder
+    (OpenCV), one process.
+
+(a) and (b) use the same worker count and batch size. Each is timed warm (files in the page
+cache) and cold (evicted with posix_fadvise(DONTNEED) first). Prints samples/s, b/a and the
+per-worker b/c.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import yaml
+
+
+def evict(paths) -> None:
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+class PerFileDataset(torch.utils.data.Dataset):
+    """What a toolkit-style loader does for every sample."""
+
+    def __init__(self, tree: Path, rows: list[dict], crop_size=256, crop_scale=2.2):
+        self.tree, self.rows, self.S, self.scale = tree, rows, crop_size, crop_scale
+
+    def __len__(self):
+        return len(self.rows)
+
+    def __getitem__(self, i):
+        from hodata import geometry
+
+        r = self.rows[i]
+        cam = self.tree / r["subject"] / r["sequence"] / r["serial"]
+        img = cv2.imread(str(cam / f"color_{r['frame']:06d}.jpg"), cv2.IMREAD_COLOR)
+        lab = np.load(cam / f"labels_{r['frame']:06d}.npz")
+        j2 = lab["joint_2d"][0].astype(np.float64)
+        j3 = lab["joint_3d"][0].astype(np.float64)
+        _ = lab["pose_m"], lab["pose_y"]
+        with open(self.tree / r["subject"] / r["sequence"] / "meta.yml") as f:
+            yaml.safe_load(f)
+        with open(self.tree / "calibration" / "intrinsics" / f"{r['serial']}_640x480.yml") as f:
+            yaml.safe_load(f)
+        if (j2 == -1).all():
+            box = np.array([80.0, 0, 560, 480]) / self.scale
+            box = np.array([320 - 240 / self.scale, 240 - 240 / self.scale, 320 + 240 / self.scale, 240 + 240 / self.scale])
+        else:
+            box = geometry.box_from_points(j2)
+        x0, y0, x1, y1 = geometry.crop_box(box, self.scale)
+        s = self.S / max(x1 - x0, 1.0)
+        A = np.array([[s, 0, -s * x0], [0, s, -s * y0]])
+        crop = cv2.warpAffine(img, A, (self.S, self.S), flags=cv2.INTER_LINEAR)
+        crop = cv2.cvtColor(crop, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0 - 0.5
+        return {"image": torch.from_numpy(crop.transpose(2, 0, 1).copy()), "joints3d": torch.from_numpy(j3)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=7)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--work", type=Path, default=None)
+    a = ap.parse_args()
+    import pyarrow.parquet as pq
+
+    from hodata.sources.dexycb import DexYCB
+    from hodata.stream import LoaderConfig, make_loader
+    from hodata.writer import ConvertOptions, convert
+
+    work = a.work or Path(tempfile.mkdtemp(prefix="hodata-bench-loader-"))
+    tree = work / f"DexYCB-f{a.frames}"
+    if not (tree / "calibration").exists():
+        from hodata.fixtures import dexycb
+
+        dexycb.generate(tree, subjects=(0,), frames_per_sequence=a.frames, with_depth=False, seed=0)
+    outs, rows = [], []
+    for split in ("s0-train", "s0-val"):
+        out = work / f"shards-{split}"
+        if not (out / "manifest.json").exists():
+            convert(DexYCB(tree), split, ConvertOptions(out=out, name=f"dexycb-{split}", workers=a.workers,
+                                                        shard_size=200, progress=False))
+        outs.append(out)
+        rows += pq.read_table(out / "index.parquet", columns=["subject", "sequence", "serial", "frame"]).to_pylist()
+    n = len(rows)
+    B, W = a.batch_size, a.workers
+    n_batches = n // B
+    tree_files = [p for p in tree.glob("*/*/*/*") if p.is_file()] + list(tree.glob("*/*/meta.yml"))
+    shard_files = [p for o in outs for p in o.glob("*.tar")]
+
+    def run_a(cold):
+        if cold:
+            evict(tree_files)
+        dl = torch.utils.data.DataLoader(PerFileDataset(tree, rows), batch_size=B, shuffle=True, num_workers=W,
+                                         drop_last=True, generator=torch.Generator().manual_seed(0))
+        t = time.perf_counter()
+        k = sum(1 for _ in dl)
+        return k * B / (time.perf_counter() - t)
+
+    def run_b(cold):
+        if cold:
+            evict(shard_files)
+        cfg = LoaderConfig(dirs=outs, batch_size=B, num_workers=W, augment=False, epoch_batches=n_batches,
+                           shuffle_buffer=500)
+        t = time.perf_counter()
+        loader = make_loader(cfg)
+        k = sum(1 for _ in loader)
+        return k * B / (time.perf_counter() - t)
+
+    jpegs = [p.read_bytes() for p in sorted(tree.glob("*/*/*/color_*.jpg"))]
+
+    def run_c():
+        t = time.perf_counter()
+        for data in jpegs:
+            cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        return len(jpegs) / (time.perf_counter() - t)
+
+    cv2.setNumThreads(1)
+    print(f"{n} samples, batch {B}, workers {W}, cores {os.cpu_count()}")
+    c = run_c()
+    print(f"(c) decode limit, 1 process      : {c:8.0f} samples/s")
+    for cold in (False, True):
+        label = "cold" if cold else "warm"
+        fa = run_a(cold)
+        fb = run_b(cold)
+        print(f"[{label}] (a) per-file loader       : {fa:8.0f} samples/s")
+        print(f"[{label}] (b) hodata stream loader  : {fb:8.0f} samples/s   b/a {fb / fa:.2f} (target >= 3)   "
+              f"per-worker b/c {fb / W / c:.2f} (target >= 0.7)")
+    if a.work is None:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,438 @@
+"""Streaming hodata shards into PyTorch: crops, augmentation, dataset mixing, DDP, exact
+evaluation and resumption (reference pipeline.md §5, model.md §2). Needs torch (``hodata[train]``).
+
+``make_loader(LoaderConfig(dirs=[...], mode="train" | "eval", ...))`` returns an iterable of
+batches (dicts of tensors). Every batch holds, per sample: ``image`` (3, S, S) float RGB − 0.5,
+``K`` of the crop, ``joints3d`` / ``joints3d_rel`` (root-relative) / ``joints2d`` (crop pixels),
+``hand_verts``, ``obj_points`` (object-table surface points posed in the camera frame), the MANO
+arrays, masks (``has_*``, 0/1 floats; masked values are 0, never NaN), and ``key``,
+``dataset``, ``object_id``.
+
+* **train**: every rank draws shards with replacement from a generator seeded by (seed, rank,
+  worker), shuffles *undecoded* samples in a buffer, decodes, augments (crop centre/scale/
+  in-plane rotation with all targets moved consistently, colour jitter), mixes outputs by
+  ``weights``, and yields exactly ``epoch_batches`` batches per epoch on every rank — so DDP
+  never waits for a rank that ran out. The stream is a deterministic function of (seed, rank,
+  world size, workers): ``start_step=S`` continues it exactly after a restart at step S with the
+  same settings (with another world size or worker count the stream is a different, equally
+  valid one — documented, not an error).
+* **eval**: map-style over ``index.parquet``: every sample exactly once, in index order; rank r
+  of W takes the r-th contiguous block (blocks differ in size by at most one sample).
+* A sample that fails to read or decode is skipped, counted (``loader.bad_samples`` in-process,
+  ``bad_samples`` in each batch from workers) and logged; the epoch goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import random
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from hodata import geometry, images, objects as objects_mod, schema
+from hodata.errors import UsageError
+
+log = logging.getLogger("hodata.stream")
+
+
+@dataclass
+class LoaderConfig:
+    dirs: list
+    mode: str = "train"                 # "train" or "eval"
+    weights: list | None = None         # mixing weights per output (train), default ∝ size
+    batch_size: int = 32
+    num_workers: int = 2
+    crop_size: int = 256
+    crop_scale: float = 2.2             # crop side = scale x the 2D joint box's longer side
+    augment: bool = True                # train only
+    center_jitter: float = 0.2          # x crop side, uniform
+    scale_sigma: float = 0.3            # N(1, sigma) clipped to scale_clip
+    scale_clip: tuple = (0.7, 1.3)
+    rotation: float = math.pi           # uniform in [-rotation, rotation] about the camera axis
+    color_jitter: tuple = (0.5, 0.5, 0.5, 0.15)  # brightness, contrast, saturation, hue
+    object_points: int = 600
+    shuffle_buffer: int = 1000
+    seed: int = 0
+    epoch_batches: int | None = None    # train: batches per rank per epoch (default: one pass)
+    start_step: int = 0                 # train: resume the stream at this global step
+    rank: int | None = None             # default: torch.distributed or $RANK
+    world_size: int | None = None
+
+
+# --- outputs ------------------------------------------------------------------------
+@dataclass
+class Output:
+    dir: Path
+    manifest: dict
+    objects: objects_mod.ObjectTable | None
+    shards: list = field(default_factory=list)  # (path, nsamples)
+
+    @property
+    def size(self) -> int:
+        return sum(n for _, n in self.shards)
+
+
+def open_output(d) -> Output:
+    d = Path(d)
+    mpath = d / "manifest.json"
+    if not mpath.is_file():
+        raise UsageError(f"{d}: no manifest.json (not a converted hodata output, or the conversion is incomplete)")
+    m = json.loads(mpath.read_text())
+    if m.get("schema_version") != schema.SCHEMA_VERSION:
+        raise UsageError(f"{d}: schema version {m.get('schema_version')} but this hodata reads "
+                         f"{schema.SCHEMA_VERSION}; convert again with this version")
+    if m.get("dry_run"):
+        raise UsageError(f"{d}: a --dry-run plan has no shards")
+    objs = objects_mod.ObjectTable.load(d) if (d / objects_mod.TABLE_FILE).is_file() else None
+    shards = [(d / s["name"], int(s["samples"])) for s in m["shards"] if s["samples"] > 0]
+    if not shards:
+        raise UsageError(f"{d}: no samples")
+    return Output(d, m, objs, shards)
+
+
+# --- one sample -------------------------------------------------------------------------
+def _rot_z(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def crop_transform(sample: schema.Sample, cfg: LoaderConfig, rng: np.random.Generator | None):
+    """(A, R, K_crop) of a sample's crop.
+
+    R rotates the camera about its optical axis (the in-plane rotation); the image of the
+    rotated camera is H = K R K^-1 applied to the image (affine, exact also when fx != fy). The
+    crop is the square of side ``side`` around H(centre), scaled to ``crop_size``: M. So the crop
+    pixels are A = (M H)[:2] of the image, the 3D targets are R X, and K_crop = M K — the stored
+    joints project onto the crop exactly.
+    """
+    a = sample.arrays
+    box = a["hand_bbox"].astype(np.float64)
+    if np.isfinite(box).all():
+        x0, y0, x1, y1 = geometry.crop_box(box, cfg.crop_scale)
+        centre, side = np.array([(x0 + x1) / 2, (y0 + y1) / 2]), max(x1 - x0, 1.0)
+    else:  # no hand in 2D: the centred square of the short side
+        centre, side = np.array([sample.width / 2, sample.height / 2]), float(min(sample.width, sample.height))
+    theta = 0.0
+    if rng is not None:
+        centre = centre + rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * side
+        side = side * float(np.clip(rng.normal(1.0, cfg.scale_sigma), *cfg.scale_clip))
+        theta = float(rng.uniform(-cfg.rotation, cfg.rotation))
+    R = _rot_z(theta)
+    K = a["intrinsics"].astype(np.float64)
+    H = K @ R @ np.linalg.inv(K)
+    c = H @ np.array([centre[0], centre[1], 1.0])
+    s = cfg.crop_size / side
+    M = np.array([[s, 0.0, -s * (c[0] - side / 2)], [0.0, s, -s * (c[1] - side / 2)], [0.0, 0.0, 1.0]])
+    return (M @ H)[:2], R, M @ K
+
+
+def process(sample: schema.Sample, objects, cfg: LoaderConfig, rng: np.random.Generator | None,
+            point_rng: np.random.Generator) -> dict:
+    """One sample -> dict of numpy arrays (and strings) for the model."""
+    a = sample.arrays
+    A, R, K_crop = crop_transform(sample, cfg, rng)
+    img = images.decode(sample.image, cv2.IMREAD_COLOR)
+    S = cfg.crop_size
+    crop = cv2.warpAffine(img, A, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    crop = cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
+    if rng is not None and cfg.color_jitter:
+        crop = _color_jitter(crop, cfg.color_jitter, rng)
+
+    def cam(x):
+        x = x.astype(np.float64)
+        return x @ R.T
+
+    j3 = cam(a["joints3d"])
+    has_j3 = bool(np.isfinite(j3).all())
+    has_root = bool(np.isfinite(j3[0]).all())
+    if has_j3:
+        q = j3 @ K_crop.T
+        j2 = q[:, :2] / q[:, 2:]
+    else:
+        j2 = a["joints2d"].astype(np.float64)
+        if np.isfinite(j2).all():
+            j2 = (np.c_[j2, np.ones(len(j2))] @ np.vstack([A, [0, 0, 1]]).T)[:, :2]
+    has_j2 = bool(np.isfinite(j2).all())
+    verts = cam(a["hand_verts"])
+    has_verts = bool(np.isfinite(verts).all())
+    obj_pts = np.zeros((cfg.object_points, 3))
+    has_obj = bool(sample.flags["has_obj_pose"] and objects is not None and sample.object_id in objects)
+    if has_obj:
+        pts = objects.get(sample.object_id)[2]
+        pick = point_rng.choice(len(pts), size=cfg.object_points, replace=len(pts) < cfg.object_points)
+        obj_pts = geometry.transform_points(a["obj_pose"], pts[pick]) @ R.T
+    mano_to_cam = a["mano_to_cam"].astype(np.float64)
+    if np.isfinite(mano_to_cam).all():
+        mano_to_cam = geometry.rigid(R, np.zeros(3)) @ mano_to_cam
+
+    def z(x):
+        return np.nan_to_num(np.asarray(x, np.float64), nan=0.0).astype(np.float32)
+
+    root = j3[0] if has_root else np.zeros(3)
+    return {
+        # uint8 across the worker boundary (4x less to copy); StreamLoader makes it float - 0.5.
+        "image": np.ascontiguousarray(crop.transpose(2, 0, 1)),
+        "K": z(K_crop), "joints3d": z(j3), "joints3d_rel": z(j3 - root if has_j3 else np.zeros((21, 3))),
+        "root3d": z(root), "joints2d": z(j2), "hand_verts": z(verts), "obj_points": z(obj_pts),
+        "mano_pose": z(a["mano_pose"]), "mano_betas": z(a["mano_betas"]), "mano_trans": z(a["mano_trans"]),
+        "mano_to_cam": z(mano_to_cam), "crop_rotation": z(R),
+        "has_hand3d": np.float32(has_j3), "has_root3d": np.float32(has_root), "has_hand2d": np.float32(has_j2),
+        "has_hand_verts": np.float32(has_verts), "has_obj_points": np.float32(has_obj),
+        "has_mano": np.float32(sample.flags["has_mano"]),
+        "key": sample.key, "dataset": sample.dataset, "object_id": sample.object_id, "side": sample.side,
+        "mano_convention": sample.mano_convention,
+    }
+
+
+def _color_jitter(rgb: np.ndarray, jitter, rng) -> np.ndarray:
+    b, c, s, h = jitter
+    x = rgb.astype(np.float32)
+    x *= rng.uniform(1 - b, 1 + b)
+    mean = x.mean()
+    x = (x - mean) * rng.uniform(1 - c, 1 + c) + mean
+    grey = x.mean(axis=2, keepdims=True)
+    x = (x - grey) * rng.uniform(1 - s, 1 + s) + grey
+    x = np.clip(x, 0, 255).astype(np.uint8)
+    if h:
+        hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
+        shift = int(round(rng.uniform(-h, h) * 180))
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + shift) % 180).astype(np.uint8)
+        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    return x
+
+
+def collate(items: list[dict]) -> dict:
+    out = {}
+    for k in items[0]:
+        vals = [it[k] for it in items]
+        out[k] = vals if isinstance(vals[0], str) else torch.as_tensor(np.stack(vals))
+    return out
+
+
+# --- ranks and workers --------------------------------------------------------------------
+def _rank_world(cfg: LoaderConfig) -> tuple[int, int]:
+    if cfg.rank is not None and cfg.world_size is not None:
+        return cfg.rank, cfg.world_size
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def _worker() -> tuple[int, int]:
+    info = torch.utils.data.get_worker_info()
+    return (info.id, info.num_workers) if info is not None else (0, 1)
+
+
+def _bad(counter: list, where: str, e: Exception) -> bool:
+    counter[0] += 1
+    log.warning("hodata.stream: skipped %s (%s: %s)", where, type(e).__name__, e)
+    return True
+
+
+def _tar_samples(path: Path, counter: list):
+    """(key, fields) of a shard; a truncated or corrupt shard yields what it can, then stops
+    that shard (counted and logged), never the epoch."""
+    from hodata.verify import iter_tar_samples
+
+    try:
+        yield from iter_tar_samples(path)
+    except Exception as e:  # noqa: BLE001 - tarfile.ReadError, OSError, duplicate members
+        _bad(counter, f"rest of shard {path}", e)
+
+
+class _TrainStream(torch.utils.data.IterableDataset):
+    def __init__(self, outputs: list[Output], cfg: LoaderConfig, rank: int, world: int):
+        super().__init__()
+        self.outputs, self.cfg, self.rank, self.world = outputs, cfg, rank, world
+        w = cfg.weights or [o.size for o in outputs]
+        if len(w) != len(outputs) or min(w) < 0 or sum(w) <= 0:
+            raise UsageError(f"weights {cfg.weights}: need one non-negative weight per output")
+        self.probs = np.asarray(w, np.float64) / sum(w)
+        self.bad = [0]
+
+    def _raw(self, oi: int, rng: random.Random):
+        """Endless raw samples of output ``oi``: shards drawn with replacement."""
+        shards = self.outputs[oi].shards
+        while True:
+            path, _ = shards[rng.randrange(len(shards))]
+            yield from _tar_samples(path, self.bad)
+
+    def __iter__(self):
+        cfg = self.cfg
+        wid, nw = _worker()
+        base = (cfg.seed, self.rank, self.world, wid, nw)
+        streams = [self._raw(i, random.Random(hash((*base, i, "shards")) & 0xFFFFFFFF)) for i in range(len(self.outputs))]
+        mix = np.random.default_rng([cfg.seed, self.rank, wid, 7])
+        buf_rng = random.Random(hash((*base, "shuffle")) & 0xFFFFFFFF)
+        buffer: list = []
+
+        def mixed():
+            while True:
+                oi = int(mix.choice(len(streams), p=self.probs))
+                key, fields = next(streams[oi])
+                yield oi, key, fields
+
+        def shuffled():
+            src = mixed()
+            for item in src:
+                buffer.append(item)
+                if len(buffer) >= cfg.shuffle_buffer:
+                    j = buf_rng.randrange(len(buffer))
+                    buffer[j], buffer[-1] = buffer[-1], buffer[j]
+                    yield buffer.pop()
+
+        # Resume: global batch g comes from worker g % nw (the DataLoader's round robin). Every
+        # worker skips floor(S / nw) batches undecoded; the loader drops the remaining S % nw.
+        B = cfg.batch_size
+        skip = (cfg.start_step // nw) * B
+        counter = 0
+        batch = []
+        for oi, key, fields in shuffled():
+            n = counter
+            counter += 1
+            if n < skip:
+                continue
+            rng = np.random.default_rng([cfg.seed, self.rank, wid, n]) if cfg.augment else None
+            prng = np.random.default_rng([cfg.seed, self.rank, wid, n, 1])
+            try:
+                sample = schema.decode(fields)
+                batch.append(process(sample, self.outputs[oi].objects, cfg, rng, prng))
+            except Exception as e:  # noqa: BLE001 - one bad sample never ends the epoch
+                _bad(self.bad, f"{self.outputs[oi].dir}:{key}", e)
+                continue
+            if len(batch) == B:
+                out = collate(batch)
+                out["bad_samples"] = torch.tensor(self.bad[0])
+                yield out
+                batch = []
+
+
+class _EvalSamples(torch.utils.data.Dataset):
+    """Map-style view over the outputs' index order (random access through tar offsets)."""
+
+    def __init__(self, outputs: list[Output], cfg: LoaderConfig):
+        import pyarrow.parquet as pq
+
+        self.outputs, self.cfg = outputs, cfg
+        self.items = []  # (output, key, shard path)
+        for oi, o in enumerate(outputs):
+            rows = pq.read_table(o.dir / "index.parquet", columns=["key", "shard"]).to_pylist()
+            self.items += [(oi, r["key"], o.dir / r["shard"]) for r in rows]
+        self._offsets: dict = {}
+        self.bad = [0]
+
+    def __len__(self):
+        return len(self.items)
+
+    def _members(self, path: Path) -> dict:
+        if path not in self._offsets:
+            table = {}
+            size = path.stat().st_size
+            try:
+                with tarfile.open(path) as tf:
+                    for m in tf:  # a truncated shard keeps the members before the damage
+                        if m.isfile() and m.offset_data + m.size <= size:
+                            key, _, suffix = m.name.partition(".")
+                            table.setdefault(key, {})[suffix] = (m.offset_data, m.size)
+            except (tarfile.TarError, OSError) as e:
+                log.warning("hodata.stream: %s is damaged (%s); its later samples are skipped", path, e)
+            self._offsets = {path: table} if len(self._offsets) > 8 else {**self._offsets, path: table}
+        return self._offsets[path]
+
+    def __getitem__(self, i):
+        oi, key, path = self.items[i]
+        try:
+            members = self._members(path)[key]
+            with open(path, "rb") as f:
+                fields = {}
+                for suffix, (off, size) in members.items():
+                    f.seek(off)
+                    fields[suffix] = f.read(size)
+            sample = schema.decode(fields)
+            prng = np.random.default_rng([self.cfg.seed, i])  # fixed points per sample
+            out = process(sample, self.outputs[oi].objects, self.cfg, None, prng)
+            out["index"] = np.int64(i)
+            return out
+        except Exception as e:  # noqa: BLE001 - counted and logged; the pass goes on
+            _bad(self.bad, f"{path}:{key}", e)
+            return None
+
+
+def _collate_eval(items):
+    good = [x for x in items if x is not None]
+    out = collate(good) if good else {"index": torch.zeros(0, dtype=torch.int64), "key": []}
+    out["bad_samples"] = torch.tensor(len(items) - len(good))
+    return out
+
+
+class StreamLoader:
+    """Iterable of batches; one ``for batch in loader`` is one epoch."""
+
+    def __init__(self, cfg: LoaderConfig):
+        if cfg.mode not in ("train", "eval"):
+            raise UsageError(f"mode {cfg.mode!r}: expected train or eval")
+        if not cfg.dirs:
+            raise UsageError("no output directories given")
+        self.cfg = cfg
+        self.outputs = [open_output(d) for d in cfg.dirs]
+        self.rank, self.world = _rank_world(cfg)
+        total = sum(o.size for o in self.outputs)
+        if cfg.mode == "train":
+            self.epoch_batches = cfg.epoch_batches or max(1, total // (cfg.batch_size * self.world))
+            n_shards = sum(len(o.shards) for o in self.outputs)
+            if n_shards < self.world * max(1, cfg.num_workers):
+                log.warning("hodata.stream: %d shards for %d ranks x %d workers: shards are drawn with replacement, "
+                            "so every rank still gets %d batches, but workers repeat shards often; convert with a "
+                            "smaller --shard-size", n_shards, self.world, cfg.num_workers, self.epoch_batches)
+            self.dataset = _TrainStream(self.outputs, cfg, self.rank, self.world)
+            self._loader = torch.utils.data.DataLoader(self.dataset, batch_size=None, num_workers=cfg.num_workers,
+                                                       persistent_workers=cfg.num_workers > 0)
+            self._it = None
+            self.step = cfg.start_step
+        else:
+            self.dataset = _EvalSamples(self.outputs, cfg)
+            n = len(self.dataset)
+            lo, hi = (self.rank * n) // self.world, ((self.rank + 1) * n) // self.world
+            self.indices = list(range(lo, hi))
+            self._loader = torch.utils.data.DataLoader(
+                torch.utils.data.Subset(self.dataset, self.indices), batch_size=cfg.batch_size, shuffle=False,
+                num_workers=cfg.num_workers, collate_fn=_collate_eval)
+
+    @property
+    def bad_samples(self) -> int:
+        return self.dataset.bad[0]
+
+    def __len__(self):
+        return self.epoch_batches if self.cfg.mode == "train" else len(self._loader)
+
+    @staticmethod
+    def _finish(batch: dict) -> dict:
+        if "image" in batch:
+            batch["image"] = batch["image"].float().div_(255.0).sub_(0.5)
+        return batch
+
+    def __iter__(self):
+        if self.cfg.mode == "eval":
+            for batch in self._loader:
+                yield self._finish(batch)
+            return
+        if self._it is None:
+            self._it = iter(self._loader)
+            for _ in range(self.cfg.start_step % max(1, self.cfg.num_workers)):
+                next(self._it)
+        for _ in range(self.epoch_batches):
+            batch = next(self._it)
+            self.step += 1
+            yield self._finish(batch)
+
+
+def make_loader(cfg: LoaderConfig) -> StreamLoader:
+    return StreamLoader(cfg)

@@ -1,0 +1,199 @@
+"""The streaming loader: crop geometry, exact evaluation, determinism and resumption, equal
+batches per rank, DDP on CPU, mixing, bad input, and a few training steps of a toy model."""
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import run_hodata  # noqa: E402
+from hodata import schema  # noqa: E402
+from hodata.errors import UsageError  # noqa: E402
+from hodata.stream import LoaderConfig, make_loader, process  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def outs(dex_tree, tmp_path_factory):
+    base = tmp_path_factory.mktemp("stream")
+    for split in ("s0-val", "minus-val"):
+        run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", split, "--out", base / split,
+                   "--shard-size", "20", "--workers", "2", "--no-progress", check=0)
+    return base
+
+
+def _gradient_sample(rng):
+    """A PNG whose colour encodes the pixel position, with a hand 0.5 m in front."""
+    w, h = 640, 480
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    img = np.dstack([u * 255.0 / (w - 1), v * 255.0 / (h - 1), np.full((h, w), 128.0)]).round().astype(np.uint8)
+    png = cv2.imencode(".png", img)[1].tobytes()
+    K = np.array([[600.0, 0, 321.0], [0, 590.0, 238.0], [0, 0, 1]])  # fx != fy on purpose
+    j3 = rng.normal(0, 0.03, (21, 3)) + [0.02, -0.01, 0.5]
+    q = j3 @ K.T
+    return schema.make_sample(key="t_0", dataset="t", image=png, ids={}, side="right",
+                              arrays={"intrinsics": K, "joints3d": j3, "joints2d": q[:, :2] / q[:, 2:]})
+
+
+def test_crop_moves_image_and_targets_together():
+    rng = np.random.default_rng(0)
+    s = _gradient_sample(rng)
+    uv0 = s.arrays["joints2d"].astype(np.float64)
+    for trial in range(5):
+        cfg = LoaderConfig(dirs=[], color_jitter=())
+        out = process(s, None, cfg, np.random.default_rng(trial), np.random.default_rng(1))
+        j3, K, j2 = out["joints3d"].astype(np.float64), out["K"].astype(np.float64), out["joints2d"].astype(np.float64)
+        q = j3 @ K.T
+        np.testing.assert_allclose(q[:, :2] / q[:, 2:], j2, atol=1e-3)
+        R = out["crop_rotation"].astype(np.float64)
+        np.testing.assert_allclose(j3, s.arrays["joints3d"] @ R.T, atol=1e-6)
+        np.testing.assert_allclose(out["joints3d_rel"][0], 0, atol=1e-7)
+        img = out["image"].transpose(1, 2, 0).astype(float)  # uint8 RGB (the loader makes it float - 0.5)
+        for (x, y), (u, v) in zip(j2, uv0):
+            if 2 <= x < 254 and 2 <= y < 254:
+                px = img[int(round(y)), int(round(x))]
+                # The BGR source had B = u, G = v; after BGR->RGB the blue channel is index 2.
+                assert abs(px[2] * 639 / 255 - u) < 4 and abs(px[1] * 479 / 255 - v) < 4
+
+
+def _keys(batches):
+    return [k for b in batches for k in b["key"]]
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_eval_pass_is_exact_for_one_and_two_ranks(outs, workers):
+    index = [r["key"] for d in ("s0-val", "minus-val")
+             for r in pq.read_table(outs / d / "index.parquet", columns=["key"]).to_pylist()]
+    for world in (1, 2):
+        per_rank = []
+        for rank in range(world):
+            cfg = LoaderConfig(dirs=[outs / "s0-val", outs / "minus-val"], mode="eval", batch_size=7,
+                               num_workers=workers, rank=rank, world_size=world)
+            per_rank.append(_keys(make_loader(cfg)))
+        assert sum(per_rank, []) == index  # all, once, in index order
+        assert abs(len(per_rank[0]) - len(per_rank[-1])) <= 1
+
+
+def test_training_stream_resumes_exactly_and_ranks_get_equal_batches(outs):
+    def cfg(**kw):
+        base = dict(dirs=[outs / "s0-val"], batch_size=4, num_workers=2, epoch_batches=6, shuffle_buffer=16, seed=3)
+        base.update(kw)
+        return LoaderConfig(**base)
+
+    full = list(make_loader(cfg()))
+    again = list(make_loader(cfg()))
+    assert _keys(full) == _keys(again)
+    assert all(torch.equal(a["image"], b["image"]) for a, b in zip(full, again))
+    resumed = list(make_loader(cfg(start_step=3, epoch_batches=3)))
+    assert _keys(resumed) == _keys(full[3:])
+    assert all(torch.equal(a["joints3d"], b["joints3d"]) for a, b in zip(resumed, full[3:]))
+    counts = [len(list(make_loader(cfg(rank=r, world_size=3, epoch_batches=None)))) for r in range(3)]
+    assert len(set(counts)) == 1 and counts[0] == 160 // (4 * 3)
+    other = list(make_loader(cfg(seed=4)))
+    assert _keys(other) != _keys(full)
+
+
+def test_mixing_weights(outs):
+    minus = {r["key"] for r in pq.read_table(outs / "minus-val" / "index.parquet", columns=["key"]).to_pylist()}
+    cfg = LoaderConfig(dirs=[outs / "s0-val", outs / "minus-val"], weights=[0, 1], batch_size=4, num_workers=0,
+                       epoch_batches=3, shuffle_buffer=8)
+    assert set(_keys(make_loader(cfg))) <= minus
+    cfg.weights = [1, 0]
+    cfg.dirs = [outs / "minus-val", outs / "s0-val"]
+    assert set(_keys(make_loader(cfg))) <= minus
+
+
+def test_bad_outputs_and_corrupt_shards(outs, tmp_path):
+    with pytest.raises(UsageError, match="no manifest"):
+        make_loader(LoaderConfig(dirs=[tmp_path]))
+    bad = tmp_path / "old"
+    shutil.copytree(outs / "minus-val", bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["schema_version"] = 0
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(UsageError, match="schema version"):
+        make_loader(LoaderConfig(dirs=[bad]))
+    broken = tmp_path / "broken"
+    shutil.copytree(outs / "s0-val", broken)
+    first = broken / m["shards"][0]["name"].replace("minus-val", "s0-val")
+    data = first.read_bytes()
+    first.write_bytes(data[: len(data) // 3])
+    loader = make_loader(LoaderConfig(dirs=[broken], batch_size=4, num_workers=0, epoch_batches=20, shuffle_buffer=4))
+    batches = list(loader)
+    assert len(batches) == 20 and loader.bad_samples > 0  # counted, the epoch went on
+    ev = make_loader(LoaderConfig(dirs=[broken], mode="eval", batch_size=8, num_workers=0))
+    seen = _keys(list(ev))
+    assert 0 < len(seen) < 160 and ev.bad_samples == 160 - len(seen)
+
+
+class _Toy(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.conv = torch.nn.Conv2d(3, 8, 5, stride=4)
+        self.head = torch.nn.Linear(8, 63)
+
+    def forward(self, x):
+        return self.head(self.conv(x).mean((2, 3))).view(-1, 21, 3)
+
+
+def _train(loader, model, opt, steps):
+    losses = []
+    for i, b in enumerate(loader):
+        pred = model(b["image"])
+        m = b["has_hand3d"][:, None, None]
+        loss = ((pred - 10 * b["joints3d_rel"]) ** 2 * m).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+        if i + 1 == steps:
+            break
+    return losses
+
+
+def test_toy_model_trains_single_process(outs):
+    torch.manual_seed(0)
+    model = _Toy()
+    opt = torch.optim.Adam(model.parameters(), 1e-2)
+    loader = make_loader(LoaderConfig(dirs=[outs / "s0-val"], batch_size=8, num_workers=1, epoch_batches=8,
+                                      shuffle_buffer=16))
+    losses = _train(loader, model, opt, 8)
+    assert len(losses) == 8 and all(np.isfinite(losses))
+
+
+def _ddp_worker(rank, world, out_dir, port, result_dir):
+    import os
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    torch.manual_seed(0)
+    model = torch.nn.parallel.DistributedDataParallel(_Toy())
+    opt = torch.optim.SGD(model.parameters(), 1e-3)
+    loader = make_loader(LoaderConfig(dirs=[out_dir], batch_size=4, num_workers=1, shuffle_buffer=8))
+    losses = _train(loader, model, opt, len(loader))
+    ev = make_loader(LoaderConfig(dirs=[out_dir], mode="eval", batch_size=8, num_workers=0))
+    keys = _keys(list(ev))
+    gathered = [None] * world
+    torch.distributed.all_gather_object(gathered, keys)
+    w = [p.detach().clone() for p in model.parameters()]
+    (result_dir / f"rank{rank}.json").write_text(json.dumps({
+        "steps": len(losses), "keys": sum(gathered, []), "param0": float(w[0].sum())}))
+    torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_processes_on_cpu(outs, tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, outs / "minus-val", port, tmp_path), nprocs=2, join=True)
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert r0["steps"] == r1["steps"] > 0
+    assert r0["param0"] == pytest.approx(r1["param0"])  # DDP kept the replicas in sync
+    index = [r["key"] for r in pq.read_table(outs / "minus-val" / "index.parquet", columns=["key"]).to_pylist()]
+    assert r0["keys"] == index
