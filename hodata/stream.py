@@ -24,6 +24,7 @@ arrays, masks (``has_*``, 0/1 floats; masked values are 0, never NaN), and ``key
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import math
@@ -142,9 +143,8 @@ def process(sample: schema.Sample, objects, cfg: LoaderConfig, rng: np.random.Ge
     img = images.decode(sample.image, cv2.IMREAD_COLOR)
     S = cfg.crop_size
     crop = cv2.warpAffine(img, A, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    crop = cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
     if rng is not None and cfg.color_jitter:
-        crop = _color_jitter(crop, cfg.color_jitter, rng)
+        crop = _color_jitter(crop[..., ::-1], cfg.color_jitter, rng)[..., ::-1]
 
     def cam(x):
         x = x.astype(np.float64)
@@ -174,12 +174,14 @@ def process(sample: schema.Sample, objects, cfg: LoaderConfig, rng: np.random.Ge
         mano_to_cam = geometry.rigid(R, np.zeros(3)) @ mano_to_cam
 
     def z(x):
-        return np.nan_to_num(np.asarray(x, np.float64), nan=0.0).astype(np.float32)
+        x = np.array(x, dtype=np.float32)
+        x[np.isnan(x)] = 0.0
+        return x
 
     root = j3[0] if has_root else np.zeros(3)
     return {
         # uint8 across the worker boundary (4x less to copy); StreamLoader makes it float - 0.5.
-        "image": np.ascontiguousarray(crop.transpose(2, 0, 1)),
+        "image": np.ascontiguousarray(crop.transpose(2, 0, 1)[::-1]),  # BGR HWC -> RGB CHW, one copy
         "K": z(K_crop), "joints3d": z(j3), "joints3d_rel": z(j3 - root if has_j3 else np.zeros((21, 3))),
         "root3d": z(root), "joints2d": z(j2), "hand_verts": z(verts), "obj_points": z(obj_pts),
         "mano_pose": z(a["mano_pose"]), "mano_betas": z(a["mano_betas"]), "mano_trans": z(a["mano_trans"]),
@@ -269,14 +271,16 @@ class _TrainStream(torch.utils.data.IterableDataset):
         cfg = self.cfg
         wid, nw = _worker()
         base = (cfg.seed, self.rank, self.world, wid, nw)
-        streams = [self._raw(i, random.Random(hash((*base, i, "shards")) & 0xFFFFFFFF)) for i in range(len(self.outputs))]
-        mix = np.random.default_rng([cfg.seed, self.rank, wid, 7])
-        buf_rng = random.Random(hash((*base, "shuffle")) & 0xFFFFFFFF)
+        # str seeds: random.Random hashes them with SHA-512, stable across processes and runs.
+        streams = [self._raw(i, random.Random(f"{base}-{i}-shards")) for i in range(len(self.outputs))]
+        mix = random.Random(f"{base}-mix")
+        cum = np.cumsum(self.probs).tolist()
+        buf_rng = random.Random(f"{base}-shuffle")
         buffer: list = []
 
         def mixed():
             while True:
-                oi = int(mix.choice(len(streams), p=self.probs))
+                oi = 0 if len(streams) == 1 else min(bisect.bisect_right(cum, mix.random()), len(streams) - 1)
                 key, fields = next(streams[oi])
                 yield oi, key, fields
 

@@ -119,15 +119,15 @@ def test_bad_outputs_and_corrupt_shards(outs, tmp_path):
         make_loader(LoaderConfig(dirs=[bad]))
     broken = tmp_path / "broken"
     shutil.copytree(outs / "s0-val", broken)
-    first = broken / m["shards"][0]["name"].replace("minus-val", "s0-val")
-    data = first.read_bytes()
-    first.write_bytes(data[: len(data) // 3])
+    for shard in sorted(broken.glob("*.tar"))[:4]:  # half the shards lose their last two thirds
+        data = shard.read_bytes()
+        shard.write_bytes(data[: len(data) // 3])
     loader = make_loader(LoaderConfig(dirs=[broken], batch_size=4, num_workers=0, epoch_batches=20, shuffle_buffer=4))
     batches = list(loader)
     assert len(batches) == 20 and loader.bad_samples > 0  # counted, the epoch went on
     ev = make_loader(LoaderConfig(dirs=[broken], mode="eval", batch_size=8, num_workers=0))
     seen = _keys(list(ev))
-    assert 0 < len(seen) < 160 and ev.bad_samples == 160 - len(seen)
+    assert 80 < len(seen) < 160 and ev.bad_samples == 160 - len(seen)
 
 
 class _Toy(torch.nn.Module):
@@ -197,3 +197,16 @@ def test_ddp_two_processes_on_cpu(outs, tmp_path):
     assert r0["param0"] == pytest.approx(r1["param0"])  # DDP kept the replicas in sync
     index = [r["key"] for r in pq.read_table(outs / "minus-val" / "index.parquet", columns=["key"]).to_pylist()]
     assert r0["keys"] == index
+
+
+def test_stream_is_the_same_in_a_new_process(outs):
+    import subprocess
+    import sys
+
+    code = ("import json,sys; from hodata.stream import LoaderConfig, make_loader; "
+            f"L = make_loader(LoaderConfig(dirs=[{str(outs / 's0-val')!r}], batch_size=4, num_workers=2, "
+            "epoch_batches=3, shuffle_buffer=8, seed=11)); print(json.dumps([k for b in L for k in b['key']]))")
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           env={**__import__("os").environ, "PYTHONHASHSEED": str(seed)}).stdout
+            for seed in (1, 2)]
+    assert runs[0] == runs[1] and len(json.loads(runs[0])) == 12
