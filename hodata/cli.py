@@ -184,6 +184,18 @@ def cmd_card(args) -> int:
     return 0
 
 
+def cmd_pipeline(args) -> int:
+    from hodata import pipeline
+
+    overrides = {}
+    for kv in args.set:
+        k, sep, v = kv.partition("=")
+        if not sep:
+            raise UsageError(f"--set {kv}: expected VAR=VALUE")
+        overrides[k] = v
+    return pipeline.run(args.file, overrides, dry_run=args.dry_run, only=args.only or None)
+
+
 def cmd_demo(args) -> int:
     from hodata.demo import run_demo
 
@@ -240,6 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
     cd.add_argument("--template", type=Path, help="card template (default: data_cards/<dataset>.md)")
     cd.add_argument("--out", type=Path, help="destination (default: DIR/README.md)")
     cd.set_defaults(func=cmd_card)
+    pl = sub.add_parser("pipeline", help="run a recipe of stages (convert, verify, stats, train, evaluate)")
+    pl.add_argument("action", choices=("run",))
+    pl.add_argument("file", type=Path)
+    pl.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="override a recipe variable")
+    pl.add_argument("--dry-run", action="store_true", help="print the stages and what would be skipped")
+    pl.add_argument("--only", action="append", default=[], metavar="STAGE", help="run only the named stage(s)")
+    pl.set_defaults(func=cmd_pipeline)
     d = sub.add_parser("demo", help="generate sample data, convert it, verify it, print the summary")
     d.add_argument("--out", default="demo_out", help="working directory (default ./demo_out)")
     d.add_argument("--workers", type=int, default=2)

@@ -1,43 +1,39 @@
-"""The embedded default job: generate a sample DexYCB tree, convert it, verify it, summarise."""
+"""The embedded default job: the ``pipelines/demo.yaml`` recipe on generated data — generate
+DexYCB and ObMan trees, convert, verify, write a report and a picture, pretrain, fine-tune and
+evaluate the model for a few steps — then a summary."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-from hodata.cli import main as cli
+from hodata.errors import UsageError
+
+RECIPE = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
 
 
 def run_demo(out: Path, workers: int = 2) -> int:
+    from hodata import pipeline
+
+    if not RECIPE.is_file():
+        raise UsageError(f"{RECIPE}: the demo recipe is not there (run the demo from a checkout of the repository)")
     out = Path(out)
-    tree = out / "DexYCB"
-    if not (tree / "calibration").is_dir():
-        print(f"[demo] generating a sample DexYCB tree (subject 01, 100 sequences x 8 cameras x 1 frame) in {tree}")
-        from hodata.fixtures import dexycb
-
-        dexycb.generate(tree, subjects=(0,), frames_per_sequence=1, seed=0)
-    steps = [
-        ["convert", "--dataset", "dexycb", "--root", str(tree), "--split", "s0-train", "--out", str(out / "s0-train"),
-         "--shard-size", "200", "--workers", str(workers), "--with", "depth,seg"],
-        ["verify", str(out / "s0-train")],
-        ["convert", "--dataset", "dexycb", "--root", str(tree), "--split", "minus-train", "--out",
-         str(out / "minus-train"), "--shard-size", "200", "--workers", str(workers)],
-        ["verify", str(out / "minus-train")],
-        ["stats", str(out / "s0-train"), str(out / "minus-train"), "--out", str(out / "report")],
-        ["inspect", str(out / "s0-train"), "--grid", "6", "--out", str(out / "inspect.png")],
-    ]
-    for argv in steps:
-        print(f"[demo] hodata {' '.join(argv)}")
-        rc = cli(argv)
-        if rc != 0:
-            print(f"[demo] failed with exit code {rc}")
-            return rc
-    import json
-
-    for name in ("s0-train", "minus-train"):
+    rc = pipeline.run(RECIPE, {"OUT": str(out), "WORKERS": str(workers)})
+    if rc != 0:
+        return rc
+    for name in ("s0-train", "minus-train", "obman-train"):
         m = json.loads((out / name / "manifest.json").read_text())
         funnel = " -> ".join(f"{f['stage']} {f['count']}" for f in m["filters"])
         print(f"[demo] {name}: {m['counts']['written']} samples, {m['num_shards']} shards, "
               f"{m['counts']['rejected']} rejected; funnel: {funnel}")
-    print(f"[demo] done: outputs in {out}/s0-train and {out}/minus-train, report {out}/report/report.html, "
-          f"picture {out}/inspect.png")
+    for run in ("obman", "dexycb-minus"):
+        rows = [json.loads(x) for x in (out / "runs" / run / "log.jsonl").read_text().splitlines()]
+        k = max(1, len(rows) // 5)
+        first = sum(r["loss"] for r in rows[:k]) / k
+        last = sum(r["loss"] for r in rows[-k:]) / k
+        print(f"[demo] training {run}: {len(rows)} steps, mean loss of the first {k} steps {first:.0f} -> "
+              f"last {k} steps {last:.0f} ({out}/runs/{run}/loss.png)")
+    scores = json.loads((out / "eval" / "scores.json").read_text())
+    print(f"[demo] evaluation on minus-val: {json.dumps(scores)}")
+    print(f"[demo] done: report {out}/report/report.html, picture {out}/inspect.png, runs in {out}/runs")
     return 0

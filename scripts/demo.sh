@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# Sets up .venv (if needed) and runs the demo: generate sample DexYCB data, convert, verify, summarise.
+# Sets up .venv (if needed) and runs the demo: pipelines/demo.yaml on generated data (convert, verify,
+# report, picture, pretrain, fine-tune, evaluate), then a summary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv
 . .venv/bin/activate
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-python -m pip install -q -e '.[report]'
+# torch is pinned to the local CPU build (an unpinned torch would pull a multi-GB CUDA build).
+python -m pip install -q torch==2.13.0
+python -m pip install -q -e '.[train,report]'
 hodata demo --out demo_out "$@"

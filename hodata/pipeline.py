@@ -1,0 +1,104 @@
+"""``hodata pipeline run FILE.yaml``: declarative recipes that chain the stages — generate or
+convert → verify → stats → pretrain → fine-tune → evaluate.
+
+A recipe is data::
+
+    name: dexycb-minus
+    vars: {DEXYCB: /data/DexYCB, OUT: /data/hodata}      # defaults; --set VAR=VALUE or $VAR override
+    stages:
+      - name: convert dexycb minus-train
+        hodata: [convert, --dataset, dexycb, --root, "${DEXYCB}", --split, minus-train, --out, "${OUT}/dexycb-minus-train"]
+        done_when: ["${OUT}/dexycb-minus-train/manifest.json"]
+      - name: pretrain on ObMan
+        python: [-m, model.train, --config, pipelines/train_obman.yaml, --set, "out=${OUT}/runs/obman"]
+        done_when: ["${OUT}/runs/obman/final.pt"]
+
+A stage runs ``hodata ARGS`` or ``python ARGS`` in a subprocess; it is skipped when every path of
+``done_when`` exists (a conversion's manifest is written last, a run's ``final.pt`` at its end),
+and a stage without ``done_when`` always runs (verify). The first failing stage stops the run
+with its exit code.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from hodata.errors import UsageError
+
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
+
+
+def load(path, overrides: dict | None = None) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: pipeline file not found")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise UsageError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("stages"), list):
+        raise UsageError(f"{path}: needs a 'stages' list")
+    # HERE = the recipe's own folder, so recipes can name their sibling config files.
+    variables = {"HERE": str(path.parent.resolve()), **{k: str(v) for k, v in (doc.get("vars") or {}).items()}}
+    for k in variables:
+        if k in os.environ:
+            variables[k] = os.environ[k]
+    variables.update({k: str(v) for k, v in (overrides or {}).items()})
+
+    def sub(x):
+        if isinstance(x, str):
+            def repl(m):
+                if m.group(1) not in variables:
+                    raise UsageError(f"{path}: undefined variable ${{{m.group(1)}}}")
+                return variables[m.group(1)]
+            return _VAR.sub(repl, x)
+        if isinstance(x, list):
+            return [sub(v) for v in x]
+        if isinstance(x, dict):
+            return {k: sub(v) for k, v in x.items()}
+        return x
+
+    stages = []
+    for i, st in enumerate(doc["stages"]):
+        if not isinstance(st, dict) or ("hodata" in st) == ("python" in st):
+            raise UsageError(f"{path}: stage {i + 1} needs exactly one of 'hodata' or 'python' (an argument list)")
+        stages.append(sub(st))
+    return {"name": doc.get("name", path.stem), "vars": variables, "stages": stages, "path": path}
+
+
+def is_done(stage: dict) -> bool:
+    marks = stage.get("done_when") or []
+    return bool(marks) and all(Path(m).exists() for m in marks)
+
+
+def run(path, overrides: dict | None = None, dry_run: bool = False, only: list[str] | None = None) -> int:
+    p = load(path, overrides)
+    print(f"[pipeline] {p['name']}: {len(p['stages'])} stages")
+    for i, st in enumerate(p["stages"], 1):
+        name = st.get("name", f"stage {i}")
+        if only and name not in only:
+            continue
+        if is_done(st):
+            print(f"[pipeline] {i}. {name}: done, skipped")
+            continue
+        argv = ([sys.executable, "-m", "hodata"] + [str(a) for a in st["hodata"]] if "hodata" in st
+                else [sys.executable] + [str(a) for a in st["python"]])
+        shown = " ".join(argv[1:] if "python" in st else ["hodata"] + argv[3:])
+        print(f"[pipeline] {i}. {name}: {shown}")
+        if dry_run:
+            continue
+        t = time.time()
+        rc = subprocess.call(argv, cwd=st.get("cwd"))
+        if rc != 0:
+            print(f"[pipeline] {i}. {name}: failed with exit code {rc}; fix it and rerun (finished stages are skipped)")
+            return rc
+        print(f"[pipeline] {i}. {name}: finished in {time.time() - t:.1f} s")
+    print(f"[pipeline] {p['name']}: complete")
+    return 0

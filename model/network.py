@@ -1,0 +1,102 @@
+"""The collaborative hand–object network (reference model.md §1.1, Algorithm 1)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from hodata.mano import ManoModel
+from hodata.mano_torch import ManoLayer
+from model.agcn import AttentionGuidedGraphConv
+from model.config import ModelConfig
+from model.icosphere import icosphere
+from model.resnet import ResNet18
+
+
+class HandEstimator(nn.Module):
+    """512-d feature -> MANO global rotation + full 45-D pose + 10 betas -> 778 vertices and 21
+    joints, root-relative (joint 0), metres, through the torch MANO layer (flat_hand_mean)."""
+
+    def __init__(self, mano: ManoModel, cfg: ModelConfig):
+        super().__init__()
+        h1, h2 = cfg.mano_hidden
+        self.mlp = nn.Sequential(nn.Linear(cfg.feature_size, h1), nn.ReLU(), nn.Linear(h1, h2), nn.ReLU())
+        self.pose = nn.Linear(h2, 48)
+        self.shape = nn.Linear(h2, 10)
+        nn.init.zeros_(self.pose.weight)   # start at the flat hand
+        nn.init.zeros_(self.pose.bias)
+        nn.init.zeros_(self.shape.weight)
+        nn.init.zeros_(self.shape.bias)
+        from hodata import conventions
+
+        self.mano = ManoLayer(mano, pca=False, flat_hand_mean=True, tips=conventions.MANO_TIP_IDS[cfg.mano_tips])
+
+    def forward(self, r):
+        z = self.mlp(r)
+        pose, betas = self.pose(z), self.shape(z)
+        verts, joints = self.mano(pose, betas)
+        root = joints[:, :1]
+        return {"verts": verts - root, "joints": joints - root, "pose": pose, "betas": betas}
+
+
+class ObjectDecoder(nn.Module):
+    """AtlasNet on the 642-vertex icosphere: per template point concat(xyz, feature) through a
+    1x1-conv MLP 515 -> 515 -> 257 -> 128 -> 3 (BN + ReLU on the first three), x atlas_scale,
+    then a predicted scale and translation (root-relative)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        v, f = icosphere(3)
+        self.register_buffer("template", torch.as_tensor(v, dtype=torch.float32).T.contiguous())  # (3, 642)
+        self.register_buffer("faces", torch.as_tensor(f))
+        c = cfg.feature_size + 3
+        self.net = nn.Sequential(
+            nn.Conv1d(c, c, 1), nn.BatchNorm1d(c), nn.ReLU(),
+            nn.Conv1d(c, 257, 1), nn.BatchNorm1d(257), nn.ReLU(),
+            nn.Conv1d(257, 128, 1), nn.BatchNorm1d(128), nn.ReLU(),
+            nn.Conv1d(128, 3, 1))
+        self.trans = nn.Sequential(nn.Linear(cfg.feature_size, 256), nn.ReLU(), nn.Linear(256, 3))
+        self.scale = nn.Sequential(nn.Linear(cfg.feature_size, 256), nn.ReLU(), nn.Linear(256, 1))
+        nn.init.ones_(self.scale[2].bias)
+        self.atlas_scale = cfg.atlas_scale
+
+    def forward(self, r):
+        B = r.shape[0]
+        t = self.template.expand(B, -1, -1)
+        x = torch.cat([t, r[:, :, None].expand(-1, -1, t.shape[2])], dim=1)
+        shape = (self.net(x) * self.atlas_scale).transpose(1, 2)          # (B, 642, 3)
+        verts = self.scale(r)[:, :, None] * shape + self.trans(r)[:, None, :]
+        return {"verts": verts}
+
+
+class CollaborativeNet(nn.Module):
+    def __init__(self, mano: ManoModel, cfg: ModelConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or ModelConfig()
+        self.enc_hand, self.enc_obj = ResNet18(), ResNet18()
+        self.hme = HandEstimator(mano, cfg)
+        self.ome = ObjectDecoder(cfg)
+        if cfg.use_agcn and cfg.iterations > 0:
+            kw = dict(out_size=cfg.feature_size, heads=cfg.heads, node_features=cfg.node_features,
+                      neighbourhood=cfg.neighbourhood, threshold=cfg.threshold, aggregate=cfg.aggregate)
+            self.gconv_hand = AttentionGuidedGraphConv(778, **kw)
+            self.gconv_obj = AttentionGuidedGraphConv(cfg.atlas_points, **kw)
+
+    def encoders(self):
+        return [self.enc_hand, self.enc_obj]
+
+    def forward(self, image):
+        cfg = self.cfg
+        r_hand = self.enc_hand(image)
+        r_obj0 = self.enc_obj(image)
+        hand = self.hme(r_hand)
+        if not (cfg.use_agcn and cfg.iterations > 0):
+            obj = self.ome(r_obj0)
+            return {"hand": hand, "obj": obj, "phi_hand": None, "phi_obj": None}
+        h_hand = h_obj = None
+        for _ in range(cfg.iterations):
+            phi_hand, h_hand = self.gconv_hand(hand["verts"], h_hand)     # a. over the hand's own vertices
+            obj = self.ome(r_obj0 + phi_hand)                               # b, c
+            phi_obj, h_obj = self.gconv_obj(obj["verts"], h_obj)           # d
+            hand = self.hme(r_hand + phi_obj)                               # e
+        return {"hand": hand, "obj": obj, "phi_hand": phi_hand, "phi_obj": phi_obj}

@@ -1,0 +1,159 @@
+"""The model package: ResNet-18 names, template, graph convolution, associative loss,
+overfitting, exact checkpoint resumption, the pipeline runner."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+torch = pytest.importorskip("torch")
+
+from conftest import run_hodata  # noqa: E402
+from hodata import mano  # noqa: E402
+from hodata.fixtures import mano_synth  # noqa: E402
+from model.agcn import AttentionGuidedGraphConv  # noqa: E402
+from model.config import ModelConfig  # noqa: E402
+from model.icosphere import icosphere  # noqa: E402
+from model.losses import associative_loss, total_loss  # noqa: E402
+from model.network import CollaborativeNet  # noqa: E402
+from model.resnet import ResNet18, load_backbone_weights  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def mano_right(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mano_model")
+    mano_synth.write_synthetic_mano(d)
+    return mano.load_mano(d / "MANO_RIGHT.pkl", use_cache=False)
+
+
+def test_resnet18_has_torchvisions_names_and_sizes(tmp_path):
+    net = ResNet18()
+    sd = net.state_dict()
+    assert len(sd) == 122  # 62 parameters + 60 BN buffers (reference model.md §4)
+    assert sum(p.numel() for p in net.parameters()) == 11_689_512
+    assert tuple(sd["conv1.weight"].shape) == (64, 3, 7, 7)
+    assert tuple(sd["layer2.0.downsample.0.weight"].shape) == (128, 64, 1, 1)
+    assert "layer1.0.downsample.0.weight" not in sd and tuple(sd["fc.weight"].shape) == (1000, 512)
+    other = ResNet18()
+    path = tmp_path / "resnet18-xxxx.pth"
+    torch.save(other.state_dict(), path)
+    with pytest.warns(UserWarning, match="not the ImageNet"):
+        load_backbone_weights(net, path)
+    assert torch.equal(net.state_dict()["layer3.1.conv2.weight"], other.state_dict()["layer3.1.conv2.weight"])
+    x = torch.randn(1, 3, 256, 256)
+    assert net.eval()(x).shape == (1, 512)
+
+
+def test_icosphere_template():
+    import trimesh
+
+    v, f = icosphere(3)
+    assert v.shape == (642, 3) and f.shape == (1280, 3)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0)
+    m = trimesh.Trimesh(v, f, process=False)
+    assert m.is_watertight and m.volume > 0
+
+
+def test_graph_convolution_neighbourhood_and_history():
+    torch.manual_seed(0)
+    g = AttentionGuidedGraphConv(50, out_size=32, heads=3, node_features=8)
+    v = torch.randn(2, 50, 3) * 0.1
+    alpha = g.attention(v)
+    assert alpha.shape == (2, 3, 50, 50)
+    np.testing.assert_allclose(alpha.sum(-1).detach().numpy(), 1.0, atol=1e-5)
+    assert (torch.diagonal(alpha, dim1=-2, dim2=-1) > 0).all()  # every node keeps itself
+    phi, h = g(v, None)
+    phi2, h2 = g(v, h)
+    assert phi.shape == (2, 32) and h.shape == (2, 50, 8) and not torch.allclose(phi, phi2)  # history matters
+    lit = AttentionGuidedGraphConv(50, out_size=32, neighbourhood="literal", aggregate="positions")
+    a = lit.attention(v)
+    assert (torch.diagonal(a, dim1=-2, dim2=-1) > 0).all() and lit(v, None)[1].shape == (2, 50, 3)
+
+
+def test_associative_loss_by_hand():
+    # B = 2, orthogonal features of norm 3: M = diag(9, 9), P = row-softmax(M).
+    ph = torch.tensor([[3.0, 0.0], [0.0, 3.0]])
+    po = torch.zeros(2, 2)
+    p = math.exp(9) / (math.exp(9) + 1)
+    P = np.array([[p, 1 - p], [1 - p, p]])
+    PP = P @ P
+    U = np.eye(2) / 4
+    expected = ((U - PP) ** 2).sum()
+    assert float(associative_loss(ph, po, classes=4)) == pytest.approx(expected, rel=1e-6)
+
+
+def _batch(outs_dir, n=4, crop=64):
+    from hodata.stream import LoaderConfig, make_loader
+
+    loader = make_loader(LoaderConfig(dirs=[outs_dir], batch_size=n, num_workers=0, crop_size=crop,
+                                      epoch_batches=1, shuffle_buffer=8, augment=False))
+    return next(iter(loader))
+
+
+@pytest.fixture(scope="module")
+def minus_val(dex_tree, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model_data") / "minus-val"
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "minus-val", "--out", out,
+               "--shard-size", "20", "--no-progress", check=0)
+    return out
+
+
+def test_forward_shapes_and_overfitting(mano_right, minus_val):
+    torch.manual_seed(0)
+    cfg = ModelConfig(node_features=4, object_classes=20)
+    net = CollaborativeNet(mano_right, cfg)
+    batch = _batch(minus_val)
+    out = net(batch["image"])
+    assert out["hand"]["verts"].shape == (4, 778, 3) and out["hand"]["joints"].shape == (4, 21, 3)
+    assert out["obj"]["verts"].shape == (4, 642, 3) and out["phi_hand"].shape == (4, 512)
+    torch.testing.assert_close(out["hand"]["joints"][:, 0], torch.zeros(4, 3))  # root-relative
+    opt = torch.optim.Adam(net.parameters(), 1e-4)  # the paper's learning rate
+    losses = []
+    for _ in range(50):
+        loss, terms = total_loss(net(batch["image"]), batch, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.5 * losses[0], (losses[0], losses[-1])
+    base = CollaborativeNet(mano_right, ModelConfig(use_agcn=False))
+    assert base(batch["image"])["phi_hand"] is None
+
+
+def test_checkpoint_resumes_to_the_identical_next_loss(minus_val, tmp_path):
+    from model.train import train
+
+    def cfg(out, max_steps):
+        return {"name": "t", "out": str(out), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
+                "model": {"node_features": 4, "object_classes": 20},
+                "loader": {"batch_size": 4, "num_workers": 0, "crop_size": 64, "shuffle_buffer": 8, "epoch_batches": 3},
+                "stages": [{"epochs": 2, "lr": 1e-4}], "max_steps": max_steps, "checkpoint_every": 1}
+
+    with pytest.warns(UserWarning):
+        full = train(cfg(tmp_path / "full", 5), progress=False)["log"]
+        train(cfg(tmp_path / "part", 4), progress=False)  # stops after step 4 (inside epoch 2)
+        resumed = train(cfg(tmp_path / "part", 5), progress=False)["log"]
+    assert [r["step"] for r in full] == [1, 2, 3, 4, 5]
+    assert resumed[-1]["step"] == 5
+    assert resumed[-1]["loss"] == pytest.approx(full[-1]["loss"], rel=1e-6)
+    assert (tmp_path / "full" / "loss.png").is_file() and (tmp_path / "full" / "log.csv").is_file()
+
+
+def test_pipeline_runner_skips_done_stages(tmp_path):
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(yaml.safe_dump({"name": "t", "vars": {"OUT": str(tmp_path / "o")}, "stages": [
+        {"name": "gen", "hodata": ["generate", "ho3d", "--out", "${OUT}/HO3D", "--frames", "1"],
+         "done_when": ["${OUT}/HO3D/train.txt"]},
+        {"name": "convert", "hodata": ["convert", "--dataset", "ho3d", "--root", "${OUT}/HO3D", "--split", "evaluation",
+                                       "--out", "${OUT}/ev", "--no-progress"], "done_when": ["${OUT}/ev/manifest.json"]},
+        {"name": "verify", "hodata": ["verify", "${OUT}/ev"]}]}))
+    p = run_hodata("pipeline", "run", recipe, check=0)
+    assert "gen: finished" in p.stdout and "convert: finished" in p.stdout
+    p = run_hodata("pipeline", "run", recipe, check=0)
+    assert "gen: done, skipped" in p.stdout and "convert: done, skipped" in p.stdout and "verify: finished" in p.stdout
+    assert json.loads((tmp_path / "o" / "ev" / "manifest.json").read_text())["counts"]["written"] == 2  # 2 evaluation sequences x 1 frame
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("stages: [{name: x, hodata: [verify, '${NOPE}']}]\n")
+    assert "NOPE" in run_hodata("pipeline", "run", bad, check=2).stderr
