@@ -74,6 +74,8 @@ class CollaborativeNet(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or ModelConfig()
         self.enc_hand, self.enc_obj = ResNet18(), ResNet18()
+        for enc in (self.enc_hand, self.enc_obj):
+            enc.fc.requires_grad_(False)  # the ImageNet head is kept only so weight files load strictly
         self.hme = HandEstimator(mano, cfg)
         self.ome = ObjectDecoder(cfg)
         if cfg.use_agcn and cfg.iterations > 0:

@@ -100,8 +100,8 @@ def _to(batch: dict, device) -> dict:
 
 def _optimizer(net, lr: float, freeze: bool):
     for enc in net.encoders():
-        for p in enc.parameters():
-            p.requires_grad_(not freeze)
+        for name, p in enc.named_parameters():
+            p.requires_grad_(not freeze and not name.startswith("fc."))
     params = [p for p in net.parameters() if p.requires_grad]
     return torch.optim.Adam(params, lr=lr)
 
@@ -184,7 +184,6 @@ def train(cfg: dict, progress: bool = True) -> dict:
     elif cfg.get("init_from"):
         init = torch.load(cfg["init_from"], map_location="cpu", weights_only=False)
         net.load_state_dict(init["model"])
-    ddp = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     log_rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()] if ckpt and (out / "log.jsonl").is_file() else []
     log_rows = [r for r in log_rows if r["step"] <= state["step"]]
     if rank == 0:  # steps after the checkpoint are redone: drop them from the log
@@ -196,6 +195,9 @@ def train(cfg: dict, progress: bool = True) -> dict:
     for si in range(state["stage"], len(stages)):
         st = stages[si]
         opt = _optimizer(net, float(st["lr"]), bool(st.get("freeze_encoders")))
+        # DDP is built per stage: it registers the parameters that need gradients at wrap time,
+        # and freezing the encoders changes that set.
+        ddp = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
         if ckpt is not None and si == state["stage"] and ckpt.get("optimizer") is not None:
             opt.load_state_dict(ckpt["optimizer"])
         loader = make_loader(cfg, cfg["train"], "train", stage=si, start_step=state["step_in_stage"])
