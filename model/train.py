@@ -12,7 +12,8 @@ Config keys (see ``pipelines/*.yaml``)::
     name, out, seed, mano_dir (or $HODATA_MANO_DIR; "synthetic" = the test asset, demos only),
     train: [output dirs], weights, eval: [output dirs], model: {ModelConfig fields},
     loader: {batch_size, num_workers, crop_size, epoch_batches, shuffle_buffer},
-    stages: [{epochs, lr, freeze_encoders}], init_from, backbone_weights, eval_every, log_every,
+    stages: [{epochs, lr, freeze_encoders}], init_from, backbone_weights, eval_every, eval_batches,
+    eval_contact (penetration + intersection volume, slow),
     checkpoint_every (steps), max_steps (optional cap for smoke runs)
 """
 
@@ -106,12 +107,15 @@ def _optimizer(net, lr: float, freeze: bool):
     return torch.optim.Adam(params, lr=lr)
 
 
-def evaluate(net, loader, device, max_batches: int | None = None) -> dict:
-    """Hand error (root-relative MPJPE, mm), PCK/AUC over 0-50 mm, object Chamfer (mm², mm)."""
+def evaluate(net, loader, device, max_batches: int | None = None, contact: bool = False) -> dict:
+    """Hand error (root-relative MPJPE, mm), PCK/AUC over 0-50 mm, object Chamfer (mm², mm) and,
+    with ``contact``, penetration depth (mm) and intersection volume (cm³) of the predictions."""
     from hodata import metrics
 
     net.eval()
-    errs, cham_sq, cham = [], [], []
+    errs, cham_sq, cham, pen, vol = [], [], [], [], []
+    hand_faces = net.hme.mano.faces.cpu().numpy()
+    obj_faces = net.ome.faces.cpu().numpy()
     with torch.no_grad():
         for i, batch in enumerate(loader):
             if max_batches is not None and i >= max_batches:
@@ -131,6 +135,11 @@ def evaluate(net, loader, device, max_batches: int | None = None) -> dict:
                 c = metrics.chamfer(ov[k], gp[k])
                 cham_sq.append(c["squared_mm2"])
                 cham.append(c["mm"])
+            if contact:
+                pv = out["hand"]["verts"].cpu().numpy()
+                for k in range(len(pv)):
+                    pen.append(1000 * metrics.max_penetration_depth(pv[k], hand_faces, ov[k], obj_faces))
+                    vol.append(1e6 * metrics.intersection_volume(pv[k], hand_faces, ov[k], obj_faces))
     net.train()
     res = {}
     if errs:
@@ -140,6 +149,8 @@ def evaluate(net, loader, device, max_batches: int | None = None) -> dict:
     if cham:
         res.update(object_chamfer_mm2=float(np.mean(cham_sq)), object_chamfer_mm=float(np.mean(cham)),
                    object_samples=len(cham))
+    if pen:
+        res.update(penetration_depth_mm=float(np.mean(pen)), intersection_volume_cm3=float(np.mean(vol)))
     return res
 
 
@@ -236,7 +247,8 @@ def train(cfg: dict, progress: bool = True) -> dict:
             if rank == 0:
                 _save(last, net, opt, state, cfg)
             if epoch_complete and eval_dirs and rank == 0 and (epoch + 1) % int(cfg.get("eval_every", 1)) == 0:
-                result = evaluate(net, make_loader(cfg, eval_dirs, "eval"), device, cfg.get("eval_batches"))
+                result = evaluate(net, make_loader(cfg, eval_dirs, "eval"), device, cfg.get("eval_batches"),
+                                  contact=bool(cfg.get("eval_contact")))
                 with open(out / "eval.jsonl", "a") as f:
                     f.write(json.dumps({"step": state["step"], "stage": si, "epoch": epoch, **result}) + "\n")
             if max_steps and state["step"] >= max_steps:

@@ -12,4 +12,5 @@ loader: {batch_size: 8, num_workers: 1, crop_size: 64, shuffle_buffer: 64, epoch
 stages:
   - {epochs: 2, lr: 1.0e-4, freeze_encoders: false}
   - {epochs: 1, lr: 1.0e-5, freeze_encoders: true}
-eval_batches: 4
+eval_batches: 2
+eval_contact: true
