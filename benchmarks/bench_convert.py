@@ -28,14 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-
-def evict(paths) -> None:
-    for p in paths:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-        finally:
-            os.close(fd)
+from common import evict
 
 
 def main() -> int:

@@ -27,19 +27,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import evict
+
 import cv2
 import numpy as np
 import torch
 import yaml
-
-
-def evict(paths) -> None:
-    for p in paths:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-        finally:
-            os.close(fd)
 
 
 class PerFileDataset(torch.utils.data.Dataset):
