@@ -71,7 +71,8 @@ def build_model(cfg: dict) -> CollaborativeNet:
         for enc in net.encoders():
             load_backbone_weights(enc, bw)
     elif not cfg.get("init_from"):
-        warnings.warn("no --backbone-weights: ResNet-18 encoders start from random initialisation", stacklevel=2)
+        warnings.warn("no backbone_weights (ImageNet resnet18-f37072fd.pth): ResNet-18 encoders start from random "
+                      "initialisation", stacklevel=2)
     return net
 
 

@@ -149,7 +149,7 @@ def _train(loader, model, opt, steps):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         if i + 1 == steps:
             break
     return losses
