@@ -175,3 +175,21 @@ def test_fast_tar_reader_equals_tarfile_and_catches_damage(tmp_path):
         list(iter_members(io.BytesIO(bytes(flipped))))
     with pytest.raises(TarFormatError, match="end of data"):
         list(iter_members(io.BytesIO(data[:700])))
+
+
+def test_convert_verify_stats_work_without_torch(tmp_path):
+    import subprocess
+    import sys
+
+    from hodata.fixtures import ho3d
+
+    ho3d.generate(tmp_path / "HO3D", frames_per_sequence=1)
+    code = ("import sys; sys.modules['torch'] = None  # importing torch now fails\n"
+            "from hodata.cli import main\n"
+            f"r = tmp = {str(tmp_path)!r}\n"
+            "codes = [main(['convert', '--dataset', 'ho3d', '--root', r + '/HO3D', '--split', 'train', '--out', r + '/o',"
+            " '--no-progress', '--workers', '1']), main(['verify', r + '/o']), main(['stats', r + '/o', '--out', r + '/rep'])]\n"
+            "sys.exit(max(codes))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "rep" / "report.html").is_file()
