@@ -1,6 +1,6 @@
 """Data cards: ``data_cards/<dataset>.md`` (Hugging Face style YAML front matter + prose) and
 ``hodata card DIR``, which writes a copy of the card with its generated counts block filled
-from a real output's statistics."""
+from a real output's statistics, and a Croissant description (``croissant.json``) beside it."""
 
 from __future__ import annotations
 
@@ -82,4 +82,7 @@ def fill_card(out_dir, template=None, dest=None) -> Path:
     filled = text[:i] + counts_block(stats) + text[j:]
     dest = Path(dest) if dest else Path(out_dir) / "README.md"
     dest.write_text(filled)
+    from hodata import croissant
+
+    croissant.write(out_dir, dest.with_name("croissant.json"))
     return dest

@@ -101,3 +101,15 @@ def test_card_fills_the_counts_block(outputs, tmp_path):
     n = pq.read_metadata(outputs / "minus-val" / "index.parquet").num_rows
     assert f"| samples | {n:,} |" in body
     assert "(run `hodata card DIR`" not in body
+
+
+def test_croissant_description_validates(outputs, tmp_path):
+    mlc = pytest.importorskip("mlcroissant", reason="mlcroissant not installed (pip install -e .[croissant])")
+    dest = tmp_path / "README.md"
+    run_hodata("card", outputs / "minus-val", "--out", dest, check=0)
+    doc = json.loads((tmp_path / "croissant.json").read_text())
+    m = json.loads((outputs / "minus-val" / "manifest.json").read_text())
+    shards = {f["name"]: f["sha256"] for f in doc["distribution"] if f["encodingFormat"] == "application/x-tar"}
+    assert shards == {s["name"]: s["sha256"] for s in m["shards"]}
+    ds = mlc.Dataset(jsonld=str(tmp_path / "croissant.json"))  # raises ValidationError when invalid
+    assert ds.metadata.name == doc["name"]

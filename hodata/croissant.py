@@ -1,0 +1,90 @@
+"""A conservative Croissant (JSON-LD, mlcommons.org/croissant/1.0) description of an output:
+a FileObject per shard (sha256 from the manifest), the index and manifest files, and a
+RecordSet over ``index.parquet`` (keys, shard, identifier columns, flags and scalars).
+Reading the ``.npy`` members inside the tars through Croissant is not described (reference
+pipeline.md §9.3: unverified in mlcroissant)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+CONTEXT = {
+    "@language": "en", "@vocab": "https://schema.org/", "sc": "https://schema.org/",
+    "cr": "http://mlcommons.org/croissant/", "rai": "http://mlcommons.org/croissant/RAI/",
+    "dct": "http://purl.org/dc/terms/",
+    "citeAs": "cr:citeAs", "column": "cr:column", "conformsTo": "dct:conformsTo",
+    "data": {"@id": "cr:data", "@type": "@json"}, "dataType": {"@id": "cr:dataType", "@type": "@vocab"},
+    "examples": {"@id": "cr:examples", "@type": "@json"}, "extract": "cr:extract", "field": "cr:field",
+    "fileProperty": "cr:fileProperty", "fileObject": "cr:fileObject", "fileSet": "cr:fileSet", "format": "cr:format",
+    "includes": "cr:includes", "isLiveDataset": "cr:isLiveDataset", "jsonPath": "cr:jsonPath", "key": "cr:key",
+    "md5": "cr:md5", "parentField": "cr:parentField", "path": "cr:path", "recordSet": "cr:recordSet",
+    "references": "cr:references", "regex": "cr:regex", "repeated": "cr:repeated", "replace": "cr:replace",
+    "separator": "cr:separator", "source": "cr:source", "subField": "cr:subField", "transform": "cr:transform",
+    "samplingRate": "cr:samplingRate", "equivalentProperty": "cr:equivalentProperty",
+}
+_TYPES = {"string": "sc:Text", "int64": "sc:Integer", "int32": "sc:Integer", "int16": "sc:Integer",
+          "float32": "sc:Float", "float64": "sc:Float", "bool": "sc:Boolean"}
+CITATIONS = {
+    "dexycb": "Chao et al., DexYCB: A Benchmark for Capturing Hand Grasping of Objects, CVPR 2021",
+    "ho3d": "Hampali et al., HOnnotate: A method for 3D Annotation of Hand and Object Poses, CVPR 2020",
+    "obman": "Hasson et al., Learning joint reconstruction of hands and manipulated objects, CVPR 2019",
+    "fhb": "Garcia-Hernando et al., First-Person Hand Action Benchmark with RGB-D Videos and 3D Hand Pose "
+           "Annotations, CVPR 2018",
+}
+LICENCE_URLS = {"dexycb": "https://dex-ycb.github.io/", "ho3d": "https://github.com/shreyashampali/ho3d",
+                "obman": "https://www.di.ens.fr/willow/research/obman/data/",
+                "fhb": "https://guiggh.github.io/publications/first-person-hands/"}
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def describe(out_dir) -> dict:
+    import pyarrow.parquet as pq
+
+    from hodata import __version__, schema
+
+    out = Path(out_dir)
+    m = json.loads((out / "manifest.json").read_text())
+    name = m.get("name") or f"{m['dataset']}-{m['preset']}"
+    files = [{"@type": "cr:FileObject", "@id": s["name"], "name": s["name"], "contentUrl": s["name"],
+              "encodingFormat": "application/x-tar", "contentSize": f"{s['bytes']} B", "sha256": s["sha256"]}
+             for s in m["shards"]]
+    for fname, fmt in (("index.parquet", "application/x-parquet"), ("manifest.json", "application/json")):
+        p = out / fname
+        files.append({"@type": "cr:FileObject", "@id": fname, "name": fname, "contentUrl": fname,
+                      "encodingFormat": fmt, "contentSize": f"{p.stat().st_size} B", "sha256": _sha256(p)})
+    arrow = pq.read_schema(out / "index.parquet")
+    fields = []
+    for col in arrow.names:
+        t = str(arrow.field(col).type)
+        t = {"large_string": "string", "double": "float64", "float": "float32"}.get(t, t)
+        fields.append({"@type": "cr:Field", "@id": f"samples/{col}", "name": col, "dataType": _TYPES.get(t, "sc:Text"),
+                       "source": {"fileObject": {"@id": "index.parquet"}, "extract": {"column": col}}})
+    return {
+        "@context": CONTEXT, "@type": "sc:Dataset", "conformsTo": "http://mlcommons.org/croissant/1.0",
+        "name": name,
+        "description": f"{m.get('preset_description', '')} — converted by hodata {__version__} "
+                       f"(schema v{schema.SCHEMA_VERSION}); local use only: {m.get('licence', '')}",
+        "license": LICENCE_URLS.get(m["dataset"], "https://example.invalid/see-manifest"),
+        "url": f"file://{out.resolve()}", "version": __version__, "citeAs": CITATIONS.get(m["dataset"], ""),
+        "creator": {"@type": "sc:Organization", "name": "hodata (conversion of the original dataset)"},
+        "datePublished": "2026-01-01", "keywords": ["hand-object", "3D hand pose", "webdataset", m["dataset"]],
+        "distribution": files,
+        "recordSet": [{"@type": "cr:RecordSet", "@id": "samples", "name": "samples",
+                       "description": "one record per sample of index.parquet (in shard order)",
+                       "key": {"@id": "samples/key"}, "field": fields}],
+    }
+
+
+def write(out_dir, dest=None) -> Path:
+    dest = Path(dest) if dest else Path(out_dir) / "croissant.json"
+    dest.write_text(json.dumps(describe(out_dir), indent=1) + "\n")
+    return dest
