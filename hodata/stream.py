@@ -18,6 +18,8 @@ arrays, masks (``has_*``, 0/1 floats; masked values are 0, never NaN), and ``key
   valid one — documented, not an error).
 * **eval**: map-style over ``index.parquet``: every sample exactly once, in index order; rank r
   of W takes the r-th contiguous block (blocks differ in size by at most one sample).
+* ``flip_left`` mirrors left hands into right ones (image, 3D targets and K; ``flipped`` says
+  which), so one right-hand MANO model serves all data (model.md §3).
 * A sample that fails to read or decode is skipped, counted (``loader.bad_samples`` in-process,
   ``bad_samples`` in each batch from workers) and logged; the epoch goes on.
 """
@@ -59,6 +61,7 @@ class LoaderConfig:
     scale_clip: tuple = (0.7, 1.3)
     rotation: float = math.pi           # uniform in [-rotation, rotation] about the camera axis
     color_jitter: tuple = (0.5, 0.5, 0.5, 0.15)  # brightness, contrast, saturation, hue
+    flip_left: bool = False             # mirror left hands into right ones (one right-hand MANO model)
     object_points: int = 600
     shuffle_buffer: int = 1000
     seed: int = 0
@@ -178,6 +181,23 @@ def process(sample: schema.Sample, objects, cfg: LoaderConfig, rng: np.random.Ge
         x[np.isnan(x)] = 0.0
         return x
 
+    flipped = bool(cfg.flip_left and sample.side == "left")
+    if flipped:
+        # Mirror the camera: X -> (-x, y, z), image columns reversed, c_x -> (S - 1) - c_x; the
+        # stored 3D targets still project exactly onto the mirrored crop.
+        crop = crop[:, ::-1]
+        mirror = np.array([-1.0, 1.0, 1.0])
+        j3, verts, obj_pts = j3 * mirror, verts * mirror, obj_pts * mirror
+        K_crop = K_crop.copy()
+        K_crop[0, 2] = (S - 1) - K_crop[0, 2]
+        if has_j3:
+            q = j3 @ K_crop.T
+            j2 = q[:, :2] / q[:, 2:]
+        elif np.isfinite(j2).all():
+            j2 = j2 * [-1.0, 1.0] + [S - 1, 0.0]
+        if np.isfinite(mano_to_cam).all():
+            mano_to_cam = np.diag([-1.0, 1.0, 1.0, 1.0]) @ mano_to_cam
+
     root = j3[0] if has_root else np.zeros(3)
     return {
         # uint8 across the worker boundary (4x less to copy); StreamLoader makes it float - 0.5.
@@ -188,8 +208,9 @@ def process(sample: schema.Sample, objects, cfg: LoaderConfig, rng: np.random.Ge
         "mano_to_cam": z(mano_to_cam), "crop_rotation": z(R),
         "has_hand3d": np.float32(has_j3), "has_root3d": np.float32(has_root), "has_hand2d": np.float32(has_j2),
         "has_hand_verts": np.float32(has_verts), "has_obj_points": np.float32(has_obj),
-        "has_mano": np.float32(sample.flags["has_mano"]),
-        "key": sample.key, "dataset": sample.dataset, "object_id": sample.object_id, "side": sample.side,
+        "has_mano": np.float32(sample.flags["has_mano"]), "flipped": np.float32(flipped),
+        "key": sample.key, "dataset": sample.dataset, "object_id": sample.object_id,
+        "side": "right" if flipped else sample.side,
         "mano_convention": sample.mano_convention,
     }
 

@@ -93,6 +93,7 @@ def make_loader(cfg: dict, dirs, mode: str, stage: int = 0, start_step: int = 0)
                            crop_size=lc.get("crop_size", 256), shuffle_buffer=lc.get("shuffle_buffer", 1000),
                            epoch_batches=lc.get("epoch_batches") if mode == "train" else None,
                            augment=lc.get("augment", True), seed=int(cfg.get("seed", 0)) + 1000 * stage,
+                           flip_left=lc.get("flip_left", True),
                            start_step=start_step))
 
 

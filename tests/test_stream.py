@@ -60,6 +60,21 @@ def test_crop_moves_image_and_targets_together():
                 assert abs(px[2] * 639 / 255 - u) < 4 and abs(px[1] * 479 / 255 - v) < 4
 
 
+def test_left_hands_are_mirrored_consistently():
+    rng = np.random.default_rng(1)
+    s = _gradient_sample(rng)
+    s.side = "left"
+    cfg = LoaderConfig(dirs=[], color_jitter=(), flip_left=True)
+    plain = process(s, None, LoaderConfig(dirs=[], color_jitter=()), None, np.random.default_rng(1))
+    out = process(s, None, cfg, None, np.random.default_rng(1))
+    assert out["side"] == "right" and out["flipped"] == 1.0 and plain["flipped"] == 0.0
+    np.testing.assert_allclose(out["joints3d"], plain["joints3d"] * [-1, 1, 1], atol=1e-7)
+    np.testing.assert_array_equal(out["image"], plain["image"][:, :, ::-1])
+    q = out["joints3d"].astype(np.float64) @ out["K"].astype(np.float64).T
+    np.testing.assert_allclose(q[:, :2] / q[:, 2:], out["joints2d"], atol=1e-3)
+    np.testing.assert_allclose(out["joints2d"][:, 0], 255 - plain["joints2d"][:, 0], atol=1e-3)
+
+
 def _keys(batches):
     return [k for b in batches for k in b["key"]]
 
