@@ -229,3 +229,20 @@ def test_real_mano_files():
     assert 0.12 < length < 0.25, length
     closed = mano.close_boundary(r.faces)
     assert len(closed) == 1552
+
+
+def test_ho3d_conversion_stores_vertices_in_opencv(asset, tmp_path):
+    from hodata.fixtures import ho3d as gen_ho3d
+
+    d, _ = asset
+    g = gen_ho3d.generate(tmp_path / "HO3D", frames_per_sequence=1, seed=9)
+    out = tmp_path / "out"
+    run_hodata("convert", "--dataset", "ho3d", "--root", g.root, "--split", "train", "--out", out, "--mano-dir", d,
+               "--no-progress", "--workers", "1", check=0)
+    right = mano.load_mano(d / "MANO_RIGHT.pkl", use_cache=False)
+    for tar in sorted(out.glob("*.tar")):
+        for key, f in tar_samples(tar):
+            aa = npy(f["mano_pose.npy"]).astype(np.float64)  # 48 axis-angle, flat_hand_mean=True
+            vn, _ = naive_mano(right, aa, npy(f["mano_betas.npy"]).astype(np.float64),
+                               npy(f["mano_trans.npy"]).astype(np.float64), conventions.MANO_TIP_IDS["ho3d_v2"])
+            np.testing.assert_allclose(npy(f["hand_verts.npy"]), vn * [1, -1, -1], atol=2e-6)  # OpenGL -> OpenCV
