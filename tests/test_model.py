@@ -157,3 +157,34 @@ def test_pipeline_runner_skips_done_stages(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("stages: [{name: x, hodata: [verify, '${NOPE}']}]\n")
     assert "NOPE" in run_hodata("pipeline", "run", bad, check=2).stderr
+
+
+def _ddp_train(rank, world, port, cfg):
+    import os
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
+    import warnings
+
+    warnings.simplefilter("ignore")
+    from model.train import train
+
+    res = train(cfg, progress=False)
+    (__import__("pathlib").Path(cfg["out"]) / f"rank{rank}.json").write_text(
+        json.dumps({"steps": res["state"]["step"], "stage": res["state"]["stage"]}))
+    torch.distributed.destroy_process_group()
+
+
+def test_trainer_under_ddp_with_a_frozen_stage(minus_val, tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = {"name": "ddp", "out": str(tmp_path / "run"), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
+           "model": {"node_features": 4, "object_classes": 20},
+           "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 64, "shuffle_buffer": 8, "epoch_batches": 2},
+           "stages": [{"epochs": 1, "lr": 1e-4}, {"epochs": 1, "lr": 1e-5, "freeze_encoders": True}]}
+    torch.multiprocessing.spawn(_ddp_train, args=(2, port, cfg), nprocs=2, join=True)
+    r = [json.loads((tmp_path / "run" / f"rank{k}.json").read_text()) for k in (0, 1)]
+    assert r[0] == r[1] == {"steps": 4, "stage": 2}
+    assert (tmp_path / "run" / "final.pt").is_file()
