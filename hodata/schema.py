@@ -6,8 +6,8 @@ A sample is stored in a shard as these tar members (``<key>.<field>``):
 ``rgb.jpg|png``    the source image bytes, unchanged (one extension per output)
 ``meta.json``      identifiers, side, object id, image size, flags, MANO convention tag
 ``<name>.npy``     every array of ``ARRAY_FIELDS``: float32, fixed shape, NaN = not available
-``depth.png``      optional extra (``--with depth``): uint16 millimetres, as the source stores it
-``seg.png``        optional extra (``--with seg``): uint8 labels as the source stores them
+``depth.png``      optional extra (``--with depth``): uint16 millimetres, 0 = no depth
+``seg.png``        optional extra (``--with seg``): uint8 labels, 255 = hand (per-dataset codes)
 =================  ==========================================================================
 
 Every sample of an output has the same members. Flags are derived from the arrays (a
