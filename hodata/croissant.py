@@ -6,9 +6,10 @@ pipeline.md §9.3: unverified in mlcroissant)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
+
+from hodata.files import sha256_file
 
 CONTEXT = {
     "@language": "en", "@vocab": "https://schema.org/", "sc": "https://schema.org/",
@@ -38,14 +39,6 @@ LICENCE_URLS = {"dexycb": "https://dex-ycb.github.io/", "ho3d": "https://github.
                 "fhb": "https://guiggh.github.io/publications/first-person-hands/"}
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def describe(out_dir) -> dict:
     import pyarrow.parquet as pq
 
@@ -60,7 +53,7 @@ def describe(out_dir) -> dict:
     for fname, fmt in (("index.parquet", "application/x-parquet"), ("manifest.json", "application/json")):
         p = out / fname
         files.append({"@type": "cr:FileObject", "@id": fname, "name": fname, "contentUrl": fname,
-                      "encodingFormat": fmt, "contentSize": f"{p.stat().st_size} B", "sha256": _sha256(p)})
+                      "encodingFormat": fmt, "contentSize": f"{p.stat().st_size} B", "sha256": sha256_file(p)})
     arrow = pq.read_schema(out / "index.parquet")
     fields = []
     for col in arrow.names:

@@ -15,7 +15,6 @@ the same computation in torch.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 
 from hodata import conventions, safe_pickle
 from hodata.errors import UsageError
+from hodata.files import cache_dir, sha256_file
 
 PARENTS = (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14)
 SHAPES = {"v_template": (778, 3), "f": (1538, 3), "shapedirs": (778, 3, 10), "posedirs": (778, 3, 135),
@@ -84,17 +84,6 @@ def _resolve(obj, where: str):
     return obj
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _cache_path(digest: str) -> Path | None:
-    base = os.environ.get("HODATA_CACHE")
-    if base and base.lower() in ("off", "0", "none"):
-        return None
-    return Path(base or Path.home() / ".cache" / "hodata") / "mano" / f"{digest}.npz"
-
-
 def load_mano(path, *, fix_left_shapedirs: bool = False, use_cache: bool = True) -> ManoModel:
     """Read an official MANO pickle into plain arrays (shapes checked against mano.md §2).
 
@@ -105,8 +94,9 @@ def load_mano(path, *, fix_left_shapedirs: bool = False, use_cache: bool = True)
     if not path.is_file():
         raise UsageError(f"MANO file {path} not found; {DOWNLOAD_HINT}")
     side = "left" if "LEFT" in path.name.upper() else "right"
-    digest = _sha256(path)
-    cache = _cache_path(digest) if use_cache else None
+    digest = sha256_file(path)
+    cache_folder = cache_dir("mano") if use_cache else None
+    cache = cache_folder / f"{digest}.npz" if cache_folder else None
     arrays = None
     if cache is not None and cache.is_file():
         try:

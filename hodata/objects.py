@@ -10,7 +10,6 @@ the source file and its sha256 per object and any object that failed to load.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import zlib
@@ -21,6 +20,7 @@ import numpy as np
 
 from hodata import geometry
 from hodata.errors import SampleError
+from hodata.files import cache_dir, sha256_file
 
 TABLE_FILE = "objects.npz"
 INFO_FILE = "objects.json"
@@ -72,14 +72,6 @@ def sample_surface(vertices, faces, count: int, seed: int) -> np.ndarray:
 
 def object_seed(object_id: str, base_seed: int = 0) -> int:
     return (zlib.crc32(object_id.encode("utf-8")) ^ base_seed) & 0x7FFFFFFF
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass
@@ -168,22 +160,12 @@ class ObjectTable:
 CACHE_VERSION = 1
 
 
-def cache_dir() -> Path | None:
-    """Where loaded meshes are cached across conversions: ``$HODATA_CACHE/objects`` (default
-    ``~/.cache/hodata/objects``); ``HODATA_CACHE=off`` disables it. Entries are keyed by the
-    file's sha256 and the sampling settings, so a changed file is never served stale."""
-    base = os.environ.get("HODATA_CACHE")
-    if base and base.lower() in ("off", "0", "none"):
-        return None
-    return Path(base or Path.home() / ".cache" / "hodata") / "objects"
-
-
 def _load_one(args):
     object_id, path, n_points, base_seed, source_root, cache = args
     try:
         if not Path(path).is_file():
             raise SampleError(f"object model missing: {path}")
-        digest = _sha256(path)
+        digest = sha256_file(path)
         rel = os.path.relpath(path, source_root) if source_root else str(path)
         seed = object_seed(object_id, base_seed)
         entry = Path(cache) / f"{digest}-{Path(path).suffix[1:]}-{n_points}-{seed}-v{CACHE_VERSION}.npz" if cache else None
@@ -216,9 +198,10 @@ def _load_one(args):
 def build(paths: dict[str, Path], *, n_points: int = DEFAULT_SURFACE_POINTS, seed: int = 0,
           pool=None, source_root: Path | None = None, cache: Path | None | str = "default") -> ObjectTable:
     """Load every object of ``paths`` (id -> model file) once, in parallel with ``pool``;
-    failures are kept in ``info``. Meshes come from the cache (``cache_dir()``) when their file
-    is unchanged; ``table.cache_hits`` says how many did."""
-    cache = cache_dir() if cache == "default" else cache
+    failures are kept in ``info``. Meshes come from the cache (``files.cache_dir("objects")``:
+    keyed by the file's sha256 and the sampling settings, so a changed file is never served
+    stale) when their file is unchanged; ``table.cache_hits`` says how many did."""
+    cache = cache_dir("objects") if cache == "default" else cache
     jobs = [(oid, Path(p), n_points, seed, str(source_root) if source_root else None, str(cache) if cache else None)
             for oid, p in sorted(paths.items())]
     if pool is not None and len(jobs) > 1:

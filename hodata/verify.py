@@ -8,7 +8,6 @@ keys appear in ``index.parquet`` order with the manifest's per-shard counts.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import tarfile
 from dataclasses import dataclass, field
@@ -18,6 +17,7 @@ import pyarrow.parquet as pq
 
 from hodata import images, schema
 from hodata.errors import SampleError, UsageError
+from hodata.files import sha256_file
 from hodata.tario import TarFormatError, UnsupportedHeader, iter_members
 from hodata.writer import INDEX, MANIFEST
 
@@ -37,14 +37,6 @@ class Report:
         if self.ok:
             return [f"OK {self.out}: {self.shards} shards, {self.samples} samples verified"]
         return [f"FAILED {self.out}: {len(self.problems)} problem(s)"] + [f"  {p}" for p in self.problems]
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def iter_tar_samples(path: Path):
@@ -134,7 +126,7 @@ def verify(out: Path, decode_images: bool = True) -> Report:
         size = path.stat().st_size
         if size != sh["bytes"]:
             rep.problems.append(f"{sh['name']}: {size} bytes, manifest says {sh['bytes']} (truncated or replaced)")
-        digest = _sha256(path)
+        digest = sha256_file(path)
         if digest != sh["sha256"]:
             rep.problems.append(f"{sh['name']}: sha256 {digest[:12]}… does not match the manifest {sh['sha256'][:12]}…")
         keys = []

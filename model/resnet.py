@@ -3,12 +3,13 @@ file (``resnet18-f37072fd.pth``) loads with ``strict=True`` (reference model.md 
 
 from __future__ import annotations
 
-import hashlib
 import warnings
 from pathlib import Path
 
 import torch
 from torch import nn
+
+from hodata.files import sha256_file
 
 IMAGENET_SHA256_PREFIX = "f37072fd"  # IMAGENET1K_V1, the 8 hex digits of the file name
 
@@ -64,7 +65,7 @@ def load_backbone_weights(net: ResNet18, path, expected_prefix: str | None = IMA
     """Load a torchvision-format state dict (strict); returns the file's sha256. A hash that does
     not start with ``expected_prefix`` is warned about (another file may be intended)."""
     path = Path(path)
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    digest = sha256_file(path)
     if expected_prefix and not digest.startswith(expected_prefix):
         warnings.warn(f"{path}: sha256 {digest[:8]}… is not the ImageNet ResNet-18 ({expected_prefix}…)", stacklevel=2)
     state = torch.load(path, map_location="cpu", weights_only=True)

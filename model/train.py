@@ -24,6 +24,7 @@ import csv
 import json
 import os
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -52,7 +53,9 @@ def mano_model(cfg: dict):
     if src == "synthetic":
         from hodata.fixtures import mano_synth
 
-        d = Path(os.environ.get("HODATA_CACHE", Path.home() / ".cache" / "hodata")) / "synthetic_mano"
+        from hodata.files import cache_dir
+
+        d = cache_dir("synthetic_mano") or Path(tempfile.mkdtemp(prefix="hodata-synthetic-mano-"))
         if not (d / "MANO_RIGHT.pkl").is_file():
             mano_synth.write_synthetic_mano(d)
         warnings.warn("using the synthetic MANO-shaped test asset: for tests and demos only, not a hand model",
