@@ -96,30 +96,27 @@ def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     return arr
 
 
-def encode_png(image: np.ndarray) -> bytes:
-    """Lossless PNG bytes with fixed settings (so shards stay byte-reproducible)."""
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise SampleError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def transcode(data: bytes, fmt: str, jpeg_quality: int = 95) -> bytes:
-    """Re-encode image bytes as ``fmt`` ('jpg' or 'png'); bytes already in ``fmt`` pass through.
-
-    Deterministic for fixed inputs and settings (OpenCV's encoders are), so shards stay
-    byte-reproducible. Colour PNGs become baseline JPEGs without chroma changes beyond
-    OpenCV's defaults.
-    """
-    if image_format(data) == fmt:
-        return data
-    img = decode(data)
+def encode(image: np.ndarray, fmt: str, jpeg_quality: int = 95) -> bytes:
+    """Encode an image as 'jpg' or 'png' with fixed settings (so shards stay byte-reproducible:
+    OpenCV's encoders are deterministic for fixed inputs and settings)."""
     if fmt == "jpg":
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     elif fmt == "png":
-        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
     else:
         raise ValueError(f"unknown image format {fmt!r}")
     if not ok:
         raise SampleError(f"{fmt} encoding failed")
     return buf.tobytes()
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """Lossless PNG bytes (``encode(image, "png")``)."""
+    return encode(image, "png")
+
+
+def transcode(data: bytes, fmt: str, jpeg_quality: int = 95) -> bytes:
+    """Re-encode image bytes as ``fmt`` ('jpg' or 'png'); bytes already in ``fmt`` pass through."""
+    if image_format(data) == fmt:
+        return data
+    return encode(decode(data), fmt, jpeg_quality)

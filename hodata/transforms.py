@@ -9,18 +9,7 @@ import cv2
 import numpy as np
 
 from hodata import images
-from hodata.errors import SampleError
 from hodata.schema import ARRAY_DTYPE, Sample
-
-
-def _encode(img: np.ndarray, fmt: str, jpeg_quality: int) -> bytes:
-    if fmt == "jpg":
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-    else:
-        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise SampleError(f"{fmt} encoding failed")
-    return buf.tobytes()
 
 
 def transcode(sample: Sample, fmt: str, jpeg_quality: int = 95) -> Sample:
@@ -55,7 +44,7 @@ def downscale(sample: Sample, max_side: int, jpeg_quality: int = 95) -> Sample:
     sx, sy = nw / w, nh / h
     img = images.decode(sample.image, cv2.IMREAD_UNCHANGED)
     small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
-    sample.image = _encode(small, sample.image_format, jpeg_quality)
+    sample.image = images.encode(small, sample.image_format, jpeg_quality)
     sample.width, sample.height = nw, nh
     a = sample.arrays
     a["intrinsics"] = scaled_intrinsics(a["intrinsics"], sx, sy).astype(ARRAY_DTYPE)
