@@ -322,9 +322,14 @@ def _fingerprint(source: Source, preset: str, opts: ConvertOptions) -> dict:
     return {"tool_version": __version__, "schema_version": schema.SCHEMA_VERSION, "dataset": source.name,
             "preset": preset, "root": str(source.root.resolve()), "source": source.fingerprint(),
             "extras": sorted(opts.extras), "shard_size": opts.shard_size, "name": opts.name,
-            "surface_points": opts.surface_points,
-            "image_format": opts.image_format, "max_side": opts.max_side,
-            "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" or opts.max_side else None}
+            "surface_points": opts.surface_points, "images": _image_options(opts)}
+
+
+def _image_options(opts: ConvertOptions) -> dict:
+    """How the stored images relate to the source files (the JPEG quality only when re-encoding)."""
+    reencoded = opts.image_format == "jpg" or bool(opts.max_side)
+    return {"format": opts.image_format, "max_side": opts.max_side,
+            "jpeg_quality": opts.jpeg_quality if reencoded else None}
 
 
 def convert(source: Source, preset: str, opts: ConvertOptions) -> dict:
@@ -495,8 +500,7 @@ def _finalise(out: Path, source: Source, preset: str, opts: ConvertOptions, plan
         "official_size": source.PRESETS[preset].official_size, "name": opts.name,
         "source_root": str(source.root.resolve()), "licence": source.licence, "dry_run": dry_run,
         "options": source.fingerprint(), "extras": sorted(opts.extras),
-        "images": {"format": opts.image_format, "max_side": opts.max_side,
-                   "jpeg_quality": opts.jpeg_quality if opts.image_format == "jpg" or opts.max_side else None},
+        "images": _image_options(opts),
         "conventions": {"camera": "OpenCV (x right, y down, z forward)", "units": "metres; pixels for 2D and K",
                         "joints": "21, standard order (0 wrist; 1-4 thumb; 5-8 index; 9-12 middle; 13-16 ring; 17-20 little)",
                         "missing": "NaN arrays; flags in meta.json"},
