@@ -263,7 +263,7 @@ def _bad(counter: list, where: str, e: Exception) -> bool:
 def _tar_samples(path: Path, counter: list):
     """(key, fields) of a shard; a truncated or corrupt shard yields what it can, then stops
     that shard (counted and logged), never the epoch."""
-    from hodata.verify import iter_tar_samples
+    from hodata.tario import iter_tar_samples
 
     try:
         yield from iter_tar_samples(path)

@@ -5,11 +5,16 @@ several layers of generic code; at 12 members per sample that was a third of the
 conversion time. Shard members are plain regular files with fixed metadata, so the
 POSIX ustar header is built here directly. Names longer than ustar allows fall back to
 ``tarfile``'s own PAX header. Readers (tarfile, GNU tar, webdataset, wids) see ordinary tars.
+The reading side (``iter_members``, ``iter_tar_samples``) is here too, for verify, inspect and
+the loader.
 """
 
 from __future__ import annotations
 
 import tarfile
+from pathlib import Path
+
+from hodata.errors import SampleError
 
 BLOCK = 512
 RECORD = 20 * BLOCK  # tarfile pads the archive to whole records; so do we
@@ -116,3 +121,51 @@ def iter_members(f):
             raise TarFormatError("unexpected end of data (truncated padding)")
         if kind in (b"0", b"\0", b"7"):
             yield name.decode("utf-8"), data
+
+
+def iter_tar_samples(path: Path):
+    """Yield (key, {field: bytes}) in tar order, grouping members by key (WebDataset's rule).
+
+    hodata's own ustar shards are read by the fast reader; other tars (PAX, GNU headers) by
+    ``tarfile``. Raises SampleError for a duplicate member, TarFormatError / tarfile errors for
+    a damaged shard."""
+    done = 0
+    try:
+        for item in _group(_fast_members(path)):
+            yield item
+            done += 1
+    except UnsupportedHeader:
+        # A PAX/GNU header (e.g. a very long key): read the shard with tarfile from there on.
+        for n, item in enumerate(_group(_tarfile_members(path))):
+            if n >= done:
+                yield item
+
+
+def _fast_members(path: Path):
+    with open(path, "rb", buffering=1 << 20) as f:
+        yield from iter_members(f)
+
+
+def _tarfile_members(path: Path):
+    with tarfile.open(path, "r|") as tf:
+        for m in tf:
+            if m.isfile():
+                yield m.name, tf.extractfile(m).read()
+
+
+def _group(members):
+    key, fields = None, {}
+    for name, data in members:
+        base = name.rsplit("/", 1)[-1]
+        prefix = name[: len(name) - len(base)]
+        k, _, suffix = base.partition(".")
+        k = prefix + k
+        if k != key:
+            if key is not None:
+                yield key, fields
+            key, fields = k, {}
+        if suffix.lower() in fields:
+            raise SampleError(f"duplicate member {name}")
+        fields[suffix.lower()] = data
+    if key is not None:
+        yield key, fields

@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 from hodata import images, schema
 from hodata.errors import SampleError, UsageError
 from hodata.files import sha256_file
-from hodata.tario import TarFormatError, UnsupportedHeader, iter_members
+from hodata.tario import TarFormatError, iter_tar_samples
 from hodata.writer import INDEX, MANIFEST
 
 
@@ -37,54 +37,6 @@ class Report:
         if self.ok:
             return [f"OK {self.out}: {self.shards} shards, {self.samples} samples verified"]
         return [f"FAILED {self.out}: {len(self.problems)} problem(s)"] + [f"  {p}" for p in self.problems]
-
-
-def iter_tar_samples(path: Path):
-    """Yield (key, {field: bytes}) in tar order, grouping members by key (WebDataset's rule).
-
-    hodata's own ustar shards are read by the fast reader; other tars (PAX, GNU headers) by
-    ``tarfile``. Raises SampleError for a duplicate member, TarFormatError / tarfile errors for
-    a damaged shard."""
-    done = 0
-    try:
-        for item in _group(_fast_members(path)):
-            yield item
-            done += 1
-    except UnsupportedHeader:
-        # A PAX/GNU header (e.g. a very long key): read the shard with tarfile from there on.
-        for n, item in enumerate(_group(_tarfile_members(path))):
-            if n >= done:
-                yield item
-
-
-def _fast_members(path: Path):
-    with open(path, "rb", buffering=1 << 20) as f:
-        yield from iter_members(f)
-
-
-def _tarfile_members(path: Path):
-    with tarfile.open(path, "r|") as tf:
-        for m in tf:
-            if m.isfile():
-                yield m.name, tf.extractfile(m).read()
-
-
-def _group(members):
-    key, fields = None, {}
-    for name, data in members:
-        base = name.rsplit("/", 1)[-1]
-        prefix = name[: len(name) - len(base)]
-        k, _, suffix = base.partition(".")
-        k = prefix + k
-        if k != key:
-            if key is not None:
-                yield key, fields
-            key, fields = k, {}
-        if suffix.lower() in fields:
-            raise SampleError(f"duplicate member {name}")
-        fields[suffix.lower()] = data
-    if key is not None:
-        yield key, fields
 
 
 def verify(out: Path, decode_images: bool = True) -> Report:

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 from hodata import geometry, images, objects as objects_mod, schema
 from hodata.conventions import BONES
 from hodata.errors import UsageError
-from hodata.verify import iter_tar_samples
+from hodata.tario import iter_tar_samples
 
 JOINT_COLOUR = (0, 255, 255)  # BGR yellow: the joint dots (drawn last, so their pixels are exact)
 OBJECT_COLOUR = (255, 128, 0)

@@ -84,7 +84,7 @@ def test_ho3d_scores_end_to_end(tmp_path):
     n = 6
     gx, gv = _gt(n, rng)
     # Predictions: similarity (with a reflection for one frame) of the GT, so every aligned score is perfect.
-    px, pv, raw_err = [], [], []
+    px, pv = [], []
     for i in range(n):
         M = _random_rotation(rng) @ (np.diag([1, -1, 1]) if i == 0 else np.eye(3))
         s, t = rng.uniform(0.8, 1.2), rng.normal(0, 0.02, 3)

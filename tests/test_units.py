@@ -149,7 +149,7 @@ def test_fast_tar_reader_equals_tarfile_and_catches_damage(tmp_path):
     import tarfile
 
     from hodata.tario import ShardTarWriter, TarFormatError, iter_members
-    from hodata.verify import iter_tar_samples
+    from hodata.tario import iter_tar_samples
 
     buf = io.BytesIO()
     w = ShardTarWriter(buf, mtime=0)
