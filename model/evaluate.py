@@ -18,9 +18,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
-from hodata import evaluation, metrics
+from hodata import evaluation
 from model.config import ModelConfig
 from model.network import CollaborativeNet
+from model.scoring import predict, score
 from model.train import make_loader, mano_model
 
 
@@ -30,45 +31,10 @@ def run(checkpoint, data_dir, out_dir, contact: bool = False, batch_size: int = 
     cfg["loader"] = {**cfg.get("loader", {}), "batch_size": batch_size, "num_workers": num_workers}
     net = CollaborativeNet(mano_model(cfg), ModelConfig.from_dict(ck["model_config"]))
     net.load_state_dict(ck["model"])
-    net.eval()
-    loader = make_loader(cfg, [data_dir], "eval")
-    keys, joints, verts, objv, gt_j, ok, roots, has_root = [], [], [], [], [], [], [], []
-    cham, pen, vol = [], [], []
-    hand_faces = net.hme.mano.faces.numpy()
-    obj_faces = net.ome.faces.numpy()
-    with torch.no_grad():
-        for batch in loader:
-            if not batch.get("key"):
-                continue
-            out = net(batch["image"])
-            pj, pv, po = (out["hand"]["joints"].numpy(), out["hand"]["verts"].numpy(), out["obj"]["verts"].numpy())
-            keys += batch["key"]
-            joints.append(pj)
-            verts.append(pv)
-            objv.append(po)
-            gt_j.append(batch["joints3d_rel"].numpy())
-            ok.append(batch["has_hand3d"].numpy() > 0)
-            roots.append(batch["root3d"].numpy())
-            has_root.append(batch["has_root3d"].numpy() > 0)
-            gp = (batch["obj_points"] - batch["root3d"][:, None]).numpy()
-            for k in range(len(pj)):
-                if batch["has_obj_points"][k] > 0 and batch["has_root3d"][k] > 0:
-                    cham.append(metrics.chamfer(po[k], gp[k]))
-                if contact:
-                    pen.append(metrics.max_penetration_depth(pv[k], hand_faces, po[k], obj_faces))
-                    vol.append(metrics.intersection_volume(pv[k], hand_faces, po[k], obj_faces))
-    J, V, O = np.concatenate(joints), np.concatenate(verts), np.concatenate(objv)
-    GJ, OK, R, HR = np.concatenate(gt_j), np.concatenate(ok), np.concatenate(roots), np.concatenate(has_root)
-    scores = {"samples": len(keys)}
-    if OK.any():
-        e = 1000 * metrics.point_errors(J[OK], GJ[OK])
-        scores.update(hand_error_mm=metrics.mean_error(e), hand_auc_0_50mm=metrics.auc(e, np.linspace(0, 50, 100)),
-                      hand_pck_20mm=float(metrics.pck(e, [20.0]).mean()), hand_samples=int(OK.sum()))
-    if cham:
-        scores.update(object_chamfer_mm2=float(np.mean([c["squared_mm2"] for c in cham])),
-                      object_chamfer_mm=float(np.mean([c["mm"] for c in cham])))
-    if contact:
-        scores.update(penetration_depth_mm=1000 * float(np.mean(pen)), intersection_volume_cm3=1e6 * float(np.mean(vol)))
+    p = predict(net, make_loader(cfg, [data_dir], "eval"), contact=contact, keep_meshes=True)
+    scores = score(p)
+    keys, J, V, O = p["keys"], p["joints"], p["verts"], p["obj_verts"]
+    R, HR = p["root3d"], p["has_root3d"].astype(bool)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "predictions.npz", keys=np.array(keys), joints_rel=J, verts_rel=V, object_verts_rel=O)

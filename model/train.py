@@ -29,7 +29,6 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import torch
 import yaml
 
@@ -113,50 +112,11 @@ def _optimizer(net, lr: float, freeze: bool):
 
 
 def evaluate(net, loader, device, max_batches: int | None = None, contact: bool = False) -> dict:
-    """Hand error (root-relative MPJPE, mm), PCK/AUC over 0-50 mm, object Chamfer (mm², mm) and,
-    with ``contact``, penetration depth (mm) and intersection volume (cm³) of the predictions."""
-    from hodata import metrics
+    """Scores of ``model.scoring`` over an evaluation loader (hand error, AUC, Chamfer, and with
+    ``contact`` penetration depth and intersection volume)."""
+    from model.scoring import predict, score
 
-    net.eval()
-    errs, cham_sq, cham, pen, vol = [], [], [], [], []
-    hand_faces = net.hme.mano.faces.cpu().numpy()
-    obj_faces = net.ome.faces.cpu().numpy()
-    with torch.no_grad():
-        for i, batch in enumerate(loader):
-            if max_batches is not None and i >= max_batches:
-                break
-            if not batch.get("key"):
-                continue
-            b = _to(batch, device)
-            out = net(b["image"])
-            pj = out["hand"]["joints"].cpu().numpy()
-            gj = batch["joints3d_rel"].numpy()
-            ok = batch["has_hand3d"].numpy() > 0
-            if ok.any():
-                errs.append(1000 * metrics.point_errors(pj[ok], gj[ok]))
-            ov = out["obj"]["verts"].cpu().numpy()
-            gp = (batch["obj_points"] - batch["root3d"][:, None]).numpy()
-            for k in np.nonzero((batch["has_obj_points"] * batch["has_root3d"]).numpy() > 0)[0]:
-                c = metrics.chamfer(ov[k], gp[k])
-                cham_sq.append(c["squared_mm2"])
-                cham.append(c["mm"])
-            if contact:
-                pv = out["hand"]["verts"].cpu().numpy()
-                for k in range(len(pv)):
-                    pen.append(1000 * metrics.max_penetration_depth(pv[k], hand_faces, ov[k], obj_faces))
-                    vol.append(1e6 * metrics.intersection_volume(pv[k], hand_faces, ov[k], obj_faces))
-    net.train()
-    res = {}
-    if errs:
-        e = np.concatenate(errs)
-        res.update(hand_error_mm=metrics.mean_error(e), hand_auc_0_50mm=metrics.auc(e, np.linspace(0, 50, 100)),
-                   hand_samples=int(len(e)))
-    if cham:
-        res.update(object_chamfer_mm2=float(np.mean(cham_sq)), object_chamfer_mm=float(np.mean(cham)),
-                   object_samples=len(cham))
-    if pen:
-        res.update(penetration_depth_mm=float(np.mean(pen)), intersection_volume_cm3=float(np.mean(vol)))
-    return res
+    return score(predict(net, loader, device, max_batches, contact=contact))
 
 
 def _plot(log_rows: list[dict], path: Path) -> None:

@@ -188,3 +188,21 @@ def test_trainer_under_ddp_with_a_frozen_stage(minus_val, tmp_path):
     r = [json.loads((tmp_path / "run" / f"rank{k}.json").read_text()) for k in (0, 1)]
     assert r[0] == r[1] == {"steps": 4, "stage": 2}
     assert (tmp_path / "run" / "final.pt").is_file()
+
+
+def test_scores_by_hand():
+    from model.scoring import score
+
+    gt = np.zeros((3, 21, 3))
+    pred = gt.copy()
+    pred[0, :, 0] = 0.010   # 10 mm everywhere on sample 0
+    pred[1, :, 1] = 0.030   # 30 mm on sample 1; sample 2 is unannotated and must not count
+    pred[2] = 1.0
+    p = {"keys": ["a", "b", "c"], "joints": pred, "gt_joints": gt, "has_hand3d": np.array([1, 1, 0]),
+         "chamfer_sq_mm2": np.array([4.0, 6.0]), "chamfer_mm": np.array([2.0, 2.5]),
+         "penetration_m": np.array([]), "intersection_m3": np.array([])}
+    s = score(p)
+    assert s["hand_error_mm"] == pytest.approx(20.0) and s["hand_samples"] == 2
+    assert s["hand_pck_20mm"] == 0.5  # 10 mm <= 20, 30 mm > 20
+    assert s["object_chamfer_mm2"] == 5.0 and s["object_chamfer_mm"] == 2.25
+    assert "penetration_depth_mm" not in s
