@@ -188,18 +188,24 @@ class FHB(Source):
     def _poses(self, path: Path) -> dict:
         return _parse_lines(path, 17, "object pose") if path.is_file() else {}
 
+    @staticmethod
+    def _frame_values(read, path: Path, frame: int):
+        """The parsed line of ``frame`` (None when the file has none); SampleError with file and
+        line for an unreadable file or a malformed line."""
+        try:
+            v = read(path).get(frame)
+        except OSError as e:
+            raise SampleError(f"unreadable {path} ({e})") from None
+        if isinstance(v, str):
+            raise SampleError(v)
+        return v
+
     def skeleton(self, row) -> np.ndarray:
         """21 joints, standard order, colour camera frame, metres."""
         path = self._seq_dir(HAND_DIR, row) / "skeleton.txt"
-        try:
-            frames = self._skeletons(path)
-        except OSError as e:
-            raise SampleError(f"unreadable {path} ({e})") from None
-        v = frames.get(row["frame"])
+        v = self._frame_values(self._skeletons, path, row["frame"])
         if v is None:
             raise SampleError(f"{path}: no line for frame {row['frame']}")
-        if isinstance(v, str):
-            raise SampleError(v)
         world_mm = conventions.reorder(v.reshape(21, 3), conventions.FHB_TO_STANDARD)
         return (world_mm @ R_DEPTH_TO_COLOUR.T + T_DEPTH_TO_COLOUR_MM) / 1000.0
 
@@ -208,15 +214,9 @@ class FHB(Source):
         if not row["object"]:
             return None
         path = self._seq_dir(self.object_pose_dir, row) / "object_pose.txt"
-        try:
-            frames = self._poses(path)
-        except OSError as e:
-            raise SampleError(f"unreadable {path} ({e})") from None
-        v = frames.get(row["frame"])
+        v = self._frame_values(self._poses, path, row["frame"])
         if v is None:
             return None
-        if isinstance(v, str):
-            raise SampleError(v)
         M = v.reshape(4, 4).T  # column-major in the file
         # X_col[mm] = R (A (1000 v) + b) + t  =>  X_col[m] = (R A) v + (R b + t) / 1000
         return geometry.rigid(R_DEPTH_TO_COLOUR @ M[:3, :3], (R_DEPTH_TO_COLOUR @ M[:3, 3] + T_DEPTH_TO_COLOUR_MM) / 1000.0)
