@@ -7,6 +7,7 @@ Exit codes: 0 success; 1 the work ran but found problems (verify failures, --str
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -149,7 +150,7 @@ def cmd_eval(args) -> int:
                                      evaluation.dexycb_ground_truth(args.split_dir))
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "dexycb_hpe.json").write_text(__import__("json").dumps(res, indent=1) + "\n")
+        (Path(args.out) / "dexycb_hpe.json").write_text(json.dumps(res, indent=1) + "\n")
     for k in ("absolute", "root_relative", "procrustes"):
         print(f"{k:<14} MPJPE {res[f'{k}_mpjpe_mm']:8.4f} mm   AUC {res[f'{k}_auc']:.4f}")
     print(f"({res['samples']} annotated samples)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -44,11 +45,7 @@ def _label(manifest: dict, out: Path) -> str:
 
 
 def _counts(values) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for v in values:
-        k = "" if v is None else str(v)
-        out[k] = out.get(k, 0) + 1
-    return dict(sorted(out.items()))
+    return dict(sorted(Counter("" if v is None else str(v) for v in values).items()))
 
 
 def _hist(values, edges) -> dict:
