@@ -40,7 +40,7 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=None, help="working directory (default: a temporary one)")
     a = ap.parse_args()
     from hodata.sources.dexycb import DexYCB
-    from hodata.writer import ConvertOptions, convert
+    from hodata.conversion import ConvertOptions, convert
 
     work = a.work or Path(tempfile.mkdtemp(prefix="hodata-bench-"))
     tree = work / f"DexYCB-f{a.frames}"

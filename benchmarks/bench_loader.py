@@ -89,7 +89,7 @@ def main() -> int:
     from hodata.sources.dexycb import DexYCB
     from hodata.stream import LoaderConfig, make_loader
     from hodata.output import MANIFEST, Output
-    from hodata.writer import ConvertOptions, convert
+    from hodata.conversion import ConvertOptions, convert
 
     work = a.work or Path(tempfile.mkdtemp(prefix="hodata-bench-loader-"))
     tree = work / f"DexYCB-f{a.frames}"

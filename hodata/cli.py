@@ -79,28 +79,29 @@ def _add_convert_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_convert(args) -> int:
-    from hodata.writer import ConvertOptions, StrictStop, convert
+    import dataclasses
 
-    cls = _source_class(args.dataset)
-    args.split = cls.resolve_preset(args.split)
-    options = cls.options_from_args(args)
+    from hodata.conversion import ConvertOptions, StrictStop, convert
     from hodata.mano import given_mano_dir
 
+    cls = _source_class(args.dataset)
+    preset = cls.resolve_preset(args.split)
+    options = cls.Options.from_args(args)
     mano_dir = given_mano_dir(args.mano_dir) if (args.mano_dir or cls.mano_capable) else None
     if mano_dir:
-        options["mano_dir"] = str(mano_dir)
+        options = dataclasses.replace(options, mano_dir=str(mano_dir))
     source = cls(args.root, options)
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be >= 1")
     extras = tuple(sorted(e for e in args.extras.split(",") if e))
-    opts = ConvertOptions(out=args.out, name=args.name or f"{args.dataset}-{args.split}", shard_size=args.shard_size,
+    opts = ConvertOptions(out=args.out, name=args.name or f"{args.dataset}-{preset.name}", shard_size=args.shard_size,
                           workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
                           dry_run=args.dry_run, extras=extras, progress=not args.no_progress,
                           image_format=args.image_format, jpeg_quality=args.jpeg_quality, max_side=args.max_side)
     for w in source.warnings:
         print(f"hodata: warning: {w}", file=sys.stderr)
     try:
-        summary = convert(source, args.split, opts)
+        summary = convert(source, preset, opts)
     except StrictStop as e:
         print(f"hodata: stopped (--strict) at the first bad sample: {e}", file=sys.stderr)
         return 1

@@ -2,10 +2,12 @@
 
 A source knows one dataset's on-disk layout and nothing about shards. It
 
+* takes its options as a frozen dataclass (``Options``), validated when it is made,
 * validates its root (``__init__``; raise UsageError for a tree that is not the dataset),
-* enumerates the ordered candidate samples of a preset (``enumerate``: columns of plan rows,
+* enumerates the ordered candidate samples of a preset (``enumerate`` returns ``Candidates``:
   cheap — it may read per-sequence metadata, never images),
-* optionally filters candidates (``filter_rows``; reads annotations only),
+* optionally filters candidates (``filter_rows``; reads annotations only) through the stages
+  its preset carries (``Preset.filters``, data),
 * names the model file of each object (``object_paths``),
 * reads one planned sample into the schema (``read``; raise SampleError for a bad sample).
 
@@ -15,12 +17,40 @@ Presets are data (``PRESETS``): what the split is, its official size, its filter
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
+from hodata import schema
+from hodata.errors import SampleError, UsageError
 from hodata.schema import Sample
+
+
+def _plain(v):
+    """A JSON-shaped copy (tuples become lists), so a fingerprint equals its own JSON round trip."""
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+@dataclass(frozen=True)
+class FilterStage:
+    """One filter of a preset, as the manifest's funnel records it: constant parameters in
+    ``params``; parameters that come from the source's options in ``option_params`` as
+    (parameter name, options field) pairs."""
+
+    name: str
+    definition: str
+    params: tuple[tuple[str, object], ...] = ()
+    option_params: tuple[tuple[str, str], ...] = ()
+
+    def describe(self, options: "SourceOptions") -> dict:
+        params = {**dict(self.params), **{k: getattr(options, f) for k, f in self.option_params}}
+        return {"name": self.name, "params": _plain(params), "definition": self.definition}
 
 
 @dataclass(frozen=True)
@@ -28,8 +58,75 @@ class Preset:
     name: str
     description: str
     official_size: int | None = None
-    filters: tuple[str, ...] = ()  # names of filter stages, applied in order
+    filters: tuple[FilterStage, ...] = ()  # applied in order
     params: dict = field(default_factory=dict)
+
+    @property
+    def filter_names(self) -> tuple[str, ...]:
+        return tuple(st.name for st in self.filters)
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """Options of a source that change its output. Subclasses add fields (named as their
+    ``convert`` flags: ``contact_mm`` for ``--contact-mm``) and checks; a value of None means
+    "not given" and is left out of the fingerprint."""
+
+    mano_dir: str | None = None
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Path):
+                object.__setattr__(self, f.name, str(v))
+            elif isinstance(v, list):
+                object.__setattr__(self, f.name, tuple(v))
+        self.check()
+
+    def check(self) -> None:
+        """Raise UsageError (naming the flag) for a bad value."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "SourceOptions":
+        """The options of a ``convert`` command line (``mano_dir`` is resolved by the caller)."""
+        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
+                      if f.name != "mano_dir" and getattr(args, f.name, None) is not None})
+
+    @classmethod
+    def from_dict(cls, values: dict | None) -> "SourceOptions":
+        names = {f.name for f in dataclasses.fields(cls)}
+        for k in values or {}:
+            if k not in names:
+                from hodata.errors import unknown
+
+                raise unknown("option", k, sorted(names))
+        return cls(**(values or {}))
+
+    def to_dict(self) -> dict:
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)
+                if getattr(self, f.name) is not None}
+
+
+@dataclass
+class Candidates:
+    """What ``enumerate`` found: the ordered candidates as columns (``key``, ``object_id``, the id
+    columns, then private columns that only ``read`` and ``filter_rows`` use and that never reach
+    the index), sequence-level rejects (dicts with ``reason``), selections made while enumerating
+    (funnel stages with ``stage``, ``params`` and ``count``) and the number of candidates before
+    those selections."""
+
+    columns: dict[str, list]
+    private: tuple[str, ...] = ()
+    rejects: list[dict] = field(default_factory=list)
+    stages: list[dict] = field(default_factory=list)
+    total: int | None = None
+
+    def __post_init__(self):
+        n = {len(v) for v in self.columns.values()}
+        if len(n) > 1:
+            raise ValueError(f"enumerated columns differ in length: {sorted(n)}")
+        if self.total is None:
+            self.total = n.pop() if n else 0
 
 
 @dataclass(frozen=True)
@@ -87,23 +184,31 @@ class Source(ABC):
     # Dataset-specific scalars of ``Sample.extra_meta`` that also go into index.parquet.
     index_columns: ClassVar[dict[str, str]] = {}
     PRESETS: ClassVar[dict[str, Preset]]
+    Options: ClassVar[type[SourceOptions]] = SourceOptions
     extras_supported: ClassVar[tuple[str, ...]] = ()
     # Sources whose MANO parameters can be turned into hand vertices with the user's MANO files.
     mano_capable: ClassVar[bool] = False
 
-    def __init__(self, root: Path, options: dict | None = None):
+    def __init__(self, root: Path, options: SourceOptions | dict | None = None):
         self.root = Path(root)
-        self.options = dict(options or {})
+        if not isinstance(options, SourceOptions):
+            options = self.Options.from_dict(options)
+        elif not isinstance(options, self.Options):
+            raise TypeError(f"{self.name} takes {self.Options.__name__}, not {type(options).__name__}")
+        self.options = options
+        # What the source found in the tree that shapes the output (goes into the fingerprint).
+        self.derived: dict = {}
         self.warnings: list[str] = []
         self._mano = None
-        if self.options.get("mano_dir"):
+        if not self.root.is_dir():
+            raise UsageError(f"--root {self.root}: not a directory")
+        if self.options.mano_dir:
             from hodata import mano
-            from hodata.errors import UsageError
 
             if not self.mano_capable:
                 raise UsageError(f"--mano-dir: {self.name} does not use MANO files")
-            self._mano = mano.load_models(self.options["mano_dir"])
-            self.options["mano_files"] = {s: m.source for s, m in self._mano.items()}
+            self._mano = mano.load_models(self.options.mano_dir)
+            self.derived["mano_files"] = {s: m.source for s, m in self._mano.items()}
 
     def mano_vertices(self, arrays: dict, convention: str, side: str):
         """Camera-frame MANO vertices of a sample's stored parameters, when ``--mano-dir`` was given."""
@@ -116,14 +221,18 @@ class Source(ABC):
 
     # --- command line ---------------------------------------------------------
     @classmethod
-    def resolve_preset(cls, name: str) -> str:
+    def resolve_preset(cls, name: str) -> Preset:
         """The preset ``name`` names: exact, or the toolkits' spelling (``s0_train``, ``S0-Train``);
         a UsageError with the closest preset otherwise."""
-        if name in cls.PRESETS:
+        if isinstance(name, Preset):
+            if cls.PRESETS.get(name.name) is not name:
+                raise UsageError(f"--split {name.name}: not a {cls.name} preset")
             return name
+        if name in cls.PRESETS:
+            return cls.PRESETS[name]
         norm = str(name).strip().lower().replace("_", "-")
         if norm in cls.PRESETS:
-            return norm
+            return cls.PRESETS[norm]
         from hodata.errors import unknown
 
         raise unknown("--split", name, cls.PRESETS) from None
@@ -135,22 +244,17 @@ class Source(ABC):
         the same way."""
         return []
 
-    @classmethod
-    def options_from_args(cls, args: argparse.Namespace) -> dict:
-        return {}
-
     # --- planning -------------------------------------------------------------
     @abstractmethod
-    def enumerate(self, preset: str) -> dict[str, list]:
-        """Ordered candidates of a preset as columns: ``key``, ``object_id``, the id columns,
-        plus any private columns the source needs in ``read``. Sequence-level problems go to
-        ``self.plan_rejects`` (list of dicts with ``reason``)."""
+    def enumerate(self, preset: Preset) -> Candidates:
+        """Ordered candidates of a preset (see ``Candidates``); sequence-level problems are
+        rejects of the result, not exceptions."""
 
-    def filter_stages(self, preset: str) -> list[dict]:
-        """Name and parameters of each filter stage of the preset (for the manifest)."""
-        return []
+    def filter_stages(self, preset: Preset) -> list[dict]:
+        """Name, parameters and definition of each filter stage of the preset (for the manifest)."""
+        return [st.describe(self.options) for st in preset.filters]
 
-    def filter_rows(self, preset: str, rows: list[dict], objects) -> list[FilterOutcome]:
+    def filter_rows(self, preset: Preset, rows: list[dict], objects) -> list[FilterOutcome]:
         """Evaluate the preset's filters on plan rows (only called when it has filters)."""
         raise NotImplementedError
 
@@ -163,9 +267,22 @@ class Source(ABC):
     def read(self, row: dict, extras: tuple[str, ...] = ()) -> Sample:
         """One planned sample in the schema; SampleError when it cannot be converted."""
 
+    def make_sample(self, row: dict, image_path: Path, size: tuple[int, int], size_note: str, **fields) -> Sample:
+        """``schema.make_sample`` for a planned row: the key, the dataset and the id columns come
+        from the row, a schema violation names the image file it came with, and an image that
+        is not ``size`` (width, height) is rejected with ``size_note`` saying what it should be."""
+        try:
+            sample = schema.make_sample(key=row["key"], dataset=self.name,
+                                        ids={c: row[c] for c in self.id_columns}, **fields)
+        except SampleError as e:
+            raise SampleError(f"{image_path}: {e}") from None
+        if (sample.width, sample.height) != tuple(size):
+            raise SampleError(f"{image_path}: image is {sample.width}x{sample.height}, {size_note}")
+        return sample
+
     def fingerprint(self) -> dict:
         """What, besides root and preset, changes the output (goes into the plan check)."""
-        return {"options": self.options}
+        return {"options": {**self.options.to_dict(), **_plain(self.derived)}}
 
-    def manifest_extra(self, preset: str) -> dict:
+    def manifest_extra(self, preset: Preset) -> dict:
         return {}

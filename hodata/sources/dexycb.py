@@ -9,19 +9,20 @@ object lies within ``--contact-mm`` of the hand.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from hodata import geometry, schema
+from hodata.errors import SampleError, UsageError
 from hodata.npio import read_npz
+from hodata.sources.base import (CONTACT_MM_OPTION, DEFAULT_CONTACT_MM, Candidates, CliOption, FilterOutcome,
+                                 FilterStage, Preset, Source, SourceOptions)
+from hodata.sources.reading import read_image, read_yaml
+
 # Real sequences have 66-76 frames; a meta.yml claiming millions would make the plan exhaust memory.
 MAX_FRAMES_PER_SEQUENCE = 10_000
-
-from hodata.errors import SampleError, UsageError
-from hodata.sources.base import CONTACT_MM_OPTION, DEFAULT_CONTACT_MM, CliOption, FilterOutcome, Preset, Source
-from hodata.sources.reading import read_image
 
 # Subject folders by index; old downloads use person names with the same date prefix.
 SUBJECTS = (
@@ -70,7 +71,12 @@ OFFICIAL_SIZES = {
     "s2-train": 436476, "s2-val": 72746, "s2-test": 72746,
     "s3-train": 436416, "s3-val": 58192, "s3-test": 87360,
 }
-MINUS_FILTERS = ("annotated", "contact")
+MINUS_FILTERS = (
+    FilterStage("annotated", "pose_m not all zero, joint_3d not all -1, grasped-object pose_y not all zero"),
+    FilterStage("contact", "min distance between the hand points and the posed grasped-object vertices (camera "
+                           "frame) <= contact_mm",
+                option_params=(("contact_mm", "contact_mm"), ("points", "contact_points"))),
+)
 
 _SETUP_DESCRIPTION = {"s0": "default", "s1": "unseen subjects", "s2": "unseen views", "s3": "unseen grasped objects"}
 PRESETS = {
@@ -88,17 +94,17 @@ _SUBJECT_RE = re.compile(r"^(\d{8})-")
 _SEQUENCE_RE = re.compile(r"^\d{8}_\d{6}$")
 
 
-def _read_yaml(path: Path) -> dict:
-    try:
-        with open(path) as f:
-            data = yaml.safe_load(f)
-    except FileNotFoundError:
-        raise SampleError(f"missing {path}") from None
-    except (OSError, yaml.YAMLError) as e:
-        raise SampleError(f"unreadable {path} ({type(e).__name__})") from None
-    if not isinstance(data, dict):
-        raise SampleError(f"{path} is not a YAML mapping")
-    return data
+@dataclass(frozen=True)
+class DexYCBOptions(SourceOptions):
+    contact_mm: float = DEFAULT_CONTACT_MM
+    contact_points: str = "joints"
+
+    def check(self) -> None:
+        object.__setattr__(self, "contact_mm", float(self.contact_mm))
+        if self.contact_points not in ("joints", "verts"):
+            raise UsageError(f"--contact-points {self.contact_points}: expected joints or verts")
+        if not self.contact_mm > 0:
+            raise UsageError(f"--contact-mm {self.contact_mm}: must be > 0")
 
 
 class DexYCB(Source):
@@ -108,15 +114,12 @@ class DexYCB(Source):
                "and must not be redistributed until the terms are checked.")
     id_columns = {"subject": "string", "sequence": "string", "serial": "string", "frame": "int64"}
     PRESETS = PRESETS
+    Options = DexYCBOptions
     extras_supported = ("depth", "seg")
     mano_capable = True
 
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        self.options.setdefault("contact_mm", DEFAULT_CONTACT_MM)
-        self.options.setdefault("contact_points", "joints")
-        if not self.root.is_dir():
-            raise UsageError(f"--root {self.root}: not a directory")
         if not (self.root / "calibration").is_dir():
             raise UsageError(f"--root {self.root}: not a DexYCB tree (no calibration/ folder)")
         by_date = {s[:8]: i for i, s in enumerate(SUBJECTS)}
@@ -130,19 +133,14 @@ class DexYCB(Source):
         missing = [SUBJECTS[i] for i in range(10) if i not in self.subject_dirs]
         if missing:
             self.warnings.append(f"tree lacks {len(missing)} of 10 subjects: {', '.join(missing)}")
-        if self.options["contact_points"] not in ("joints", "verts"):
-            raise UsageError(f"--contact-points {self.options['contact_points']}: expected joints or verts")
-        if self.options["contact_points"] == "verts" and self._mano is None:
+        if self.options.contact_points == "verts" and self._mano is None:
             from hodata.mano import DOWNLOAD_HINT
 
             raise UsageError(f"--contact-points verts needs the MANO files: {DOWNLOAD_HINT}")
-        if not self.options["contact_mm"] > 0:
-            raise UsageError(f"--contact-mm {self.options['contact_mm']}: must be > 0")
         self._sequences: dict[int, list[str]] = {}
         self._meta: dict[tuple[str, str], dict] = {}
         self._K: dict[str, np.ndarray] = {}
         self._betas: dict[str, np.ndarray] = {}
-        self.plan_rejects: list[dict] = []
 
     # --- command line ---------------------------------------------------------
     @classmethod
@@ -150,13 +148,6 @@ class DexYCB(Source):
         return [CONTACT_MM_OPTION,
                 CliOption("--contact-points", choices=("joints", "verts"), default="joints",
                           help="hand points for the DexYCB⁻ distance: the 21 joints, or the 778 MANO vertices")]
-
-    @classmethod
-    def options_from_args(cls, args) -> dict:
-        return {"contact_mm": float(args.contact_mm), "contact_points": args.contact_points}
-
-    def fingerprint(self) -> dict:
-        return {"options": self.options}
 
     # --- tree -----------------------------------------------------------------
     def sequences(self, subject_idx: int) -> list[str]:
@@ -173,7 +164,7 @@ class DexYCB(Source):
         k = (subject, sequence)
         if k not in self._meta:
             path = self.root / subject / sequence / "meta.yml"
-            m = _read_yaml(path)
+            m = read_yaml(path)
             try:
                 serials = [str(s) for s in m["serials"]]
                 num_frames = int(m["num_frames"])
@@ -196,7 +187,7 @@ class DexYCB(Source):
     def intrinsics(self, serial: str) -> np.ndarray:
         if serial not in self._K:
             path = self.root / "calibration" / "intrinsics" / f"{serial}_{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}.yml"
-            c = _read_yaml(path)
+            c = read_yaml(path)
             try:
                 col = c["color"]
                 K = np.array([[col["fx"], 0, col["ppx"]], [0, col["fy"], col["ppy"]], [0, 0, 1]], dtype=np.float64)
@@ -208,22 +199,17 @@ class DexYCB(Source):
     def betas(self, calib: str) -> np.ndarray:
         if calib not in self._betas:
             path = self.root / "calibration" / f"mano_{calib}" / "mano.yml"
-            b = np.asarray(_read_yaml(path).get("betas"), dtype=np.float64)
+            b = np.asarray(read_yaml(path).get("betas"), dtype=np.float64)
             if b.shape != (10,) or not np.isfinite(b).all():
                 raise SampleError(f"{path}: betas must be 10 finite numbers")
             self._betas[calib] = b
         return self._betas[calib]
 
     # --- planning -------------------------------------------------------------
-    def _split_of(self, preset: str) -> str:
-        if preset not in self.PRESETS:
-            raise UsageError(f"--split {preset}: unknown DexYCB preset (choose from {', '.join(self.PRESETS)})")
-        return self.PRESETS[preset].params.get("base", preset)
-
-    def enumerate(self, preset: str) -> dict[str, list]:
-        subj_sel, serial_sel, seq_sel = SPLITS[self._split_of(preset)]
+    def enumerate(self, preset: Preset) -> Candidates:
+        subj_sel, serial_sel, seq_sel = SPLITS[preset.params.get("base", preset.name)]
         cols = {c: [] for c in ("key", "object_id", "subject", "sequence", "serial", "frame", "side")}
-        self.plan_rejects = []
+        rejects = []
         for si in subj_sel:
             if si not in self.subject_dirs:
                 continue
@@ -234,7 +220,7 @@ class DexYCB(Source):
                 try:
                     m = self.meta(subject, sequence)
                 except SampleError as e:
-                    self.plan_rejects.append({"key": None, "subject": subject, "sequence": sequence,
+                    rejects.append({"key": None, "subject": subject, "sequence": sequence,
                                               "reason": f"whole sequence skipped: {e}"})
                     continue
                 for ci in serial_sel:
@@ -248,26 +234,11 @@ class DexYCB(Source):
                     cols["serial"].extend([serial] * n)
                     cols["frame"].extend(range(n))
                     cols["side"].extend([m["side"]] * n)
-        return cols
-
-    def filter_stages(self, preset: str) -> list[dict]:
-        self._split_of(preset)
-        stages = []
-        for name in self.PRESETS[preset].filters:
-            if name == "annotated":
-                stages.append({"name": "annotated", "params": {},
-                               "definition": "pose_m not all zero, joint_3d not all -1, grasped-object pose_y not all zero"})
-            elif name == "contact":
-                stages.append({"name": "contact",
-                               "params": {"contact_mm": self.options["contact_mm"],
-                                          "points": self.options["contact_points"]},
-                               "definition": "min distance between the hand points and the posed grasped-object "
-                                             "vertices (camera frame) <= contact_mm"})
-        return stages
+        return Candidates(cols, private=("side",), rejects=rejects)
 
     def filter_rows(self, preset, rows, objects) -> list[FilterOutcome]:
         out = []
-        thr = self.options["contact_mm"] / 1000.0
+        thr = self.options.contact_mm / 1000.0
         for row in rows:
             try:
                 lab = self._labels(row)
@@ -282,7 +253,7 @@ class DexYCB(Source):
                 out.append(FilterOutcome(1, f"object model unavailable: {objects.info.get('failed', {}).get(row['object_id'], row['object_id'])}"))
                 continue
             points = j3
-            if self.options["contact_points"] == "verts":
+            if self.options.contact_points == "verts":
                 points = self.mano_vertices(self._mano_arrays(row, lab), "dexycb_pca45", row["side"])
             d = objects.min_distance(row["object_id"], pose, points)
             out.append(FilterOutcome(2 if d <= thr else 1))
@@ -364,17 +335,11 @@ class DexYCB(Source):
             from hodata.images import encode_png
 
             extra_bytes["seg"] = encode_png(lab["seg"].astype(np.uint8))
-        try:
-            sample = schema.make_sample(
-                key=row["key"], dataset=self.name, image=image,
-                ids={c: row[c] for c in self.id_columns}, side=m["side"], object_id=m["object_id"],
-                arrays=arrays, mano_convention="dexycb_pca45" if lab["has_hand"] else "none",
-                extras=extra_bytes, extra_meta={"ycb_ids": m["ycb_ids"], "ycb_grasp_ind": m["grasp_ind"]})
-        except SampleError as e:
-            raise SampleError(f"{img_path}: {e}") from None
-        if (sample.width, sample.height) != IMAGE_SIZE:
-            raise SampleError(f"{img_path}: image is {sample.width}x{sample.height}, intrinsics are for "
-                              f"{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}")
+        sample = self.make_sample(
+            row, img_path, IMAGE_SIZE, f"intrinsics are for {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}",
+            image=image, side=m["side"], object_id=m["object_id"],
+            arrays=arrays, mano_convention="dexycb_pca45" if lab["has_hand"] else "none",
+            extras=extra_bytes, extra_meta={"ycb_ids": m["ycb_ids"], "ycb_grasp_ind": m["grasp_ind"]})
         if "depth" in extras:
             from hodata.images import probe
 
@@ -384,6 +349,6 @@ class DexYCB(Source):
                 raise SampleError(f"depth of {img_path}: {e}") from None
         return sample
 
-    def manifest_extra(self, preset: str) -> dict:
+    def manifest_extra(self, preset: Preset) -> dict:
         return {"mano_betas": "per subject from calibration/mano_<mano_calib>/mano.yml",
                 "depth_units": "uint16 millimetres (aligned to colour)" }

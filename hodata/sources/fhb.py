@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import functools
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hodata import conventions, geometry, schema
 from hodata.errors import SampleError, UsageError
-from hodata.sources.base import CONTACT_MM_OPTION, DEFAULT_CONTACT_MM, CliOption, FilterOutcome, Preset, Source
+from hodata.sources.base import (CONTACT_MM_OPTION, DEFAULT_CONTACT_MM, Candidates, CliOption, FilterOutcome,
+                                 FilterStage, Preset, Source, SourceOptions)
 from hodata.sources.reading import read_image
 
 IMAGE_SIZE = (1920, 1080)
@@ -48,26 +50,28 @@ OBJECT_ACTIONS = {
 OBJECTS = ("juice_bottle", "liquid_soap", "milk", "salt")
 
 _FHB_MINUS = {"halves": ("train", "test"), "exclude_objects": ("milk",)}
+OBJECT_POSE_STAGE = FilterStage("object_pose", "the frame has a line in the sequence's object_pose.txt (object "
+                                               "actions only)")
+NO_MILK_STAGE = FilterStage("no_milk", "object is not milk (obman_train topology 0)",
+                            params=(("excluded", _FHB_MINUS["exclude_objects"]),))
+CONTACT_STAGE = FilterStage("contact", "min distance between the posed .ply vertices and the 21 joints, colour "
+                                       "camera frame, <= contact_mm",
+                            params=(("points", "joints"),), option_params=(("contact_mm", "contact_mm"),))
 PRESETS = {
     "action-train": Preset("action-train", "action split, training half of the split file: frames with an object "
                                            "pose, all 4 objects, no distance filter",
-                           filters=("object_pose",), params={"halves": ("train",)}),
+                           filters=(OBJECT_POSE_STAGE,), params={"halves": ("train",)}),
     "action-test": Preset("action-test", "action split, test half of the split file: frames with an object pose, "
                                          "all 4 objects, no distance filter",
-                          filters=("object_pose",), params={"halves": ("test",)}),
+                          filters=(OBJECT_POSE_STAGE,), params={"halves": ("test",)}),
     "minus-train": Preset("minus-train", "FHB⁻ (obman_train subject split): Subjects 1, 3, 4, object frames, no milk, "
                                          "hand within --contact-mm of the object",
-                          filters=("object_pose", "no_milk", "contact"),
+                          filters=(OBJECT_POSE_STAGE, NO_MILK_STAGE, CONTACT_STAGE),
                           params={**_FHB_MINUS, "subjects": ("Subject_1", "Subject_3", "Subject_4")}),
     "minus-test": Preset("minus-test", "FHB⁻ (obman_train subject split): Subjects 2, 5, 6, object frames, no milk, "
                                        "hand within --contact-mm of the object",
-                         filters=("object_pose", "no_milk", "contact"),
+                         filters=(OBJECT_POSE_STAGE, NO_MILK_STAGE, CONTACT_STAGE),
                          params={**_FHB_MINUS, "subjects": ("Subject_2", "Subject_5", "Subject_6")}),
-}
-_STAGE_DEFINITIONS = {
-    "object_pose": "the frame has a line in the sequence's object_pose.txt (object actions only)",
-    "no_milk": "object is not milk (obman_train topology 0)",
-    "contact": "min distance between the posed .ply vertices and the 21 joints, colour camera frame, <= contact_mm",
 }
 _SPLIT_LINE = re.compile(r"^(Subject_\d+)/([A-Za-z_]+)/(\d+)\s+(\d+)$")
 
@@ -102,6 +106,16 @@ def _parse_lines(path: Path, n_values: int, what: str) -> dict[int, np.ndarray |
     return out
 
 
+@dataclass(frozen=True)
+class FHBOptions(SourceOptions):
+    contact_mm: float = DEFAULT_CONTACT_MM
+
+    def check(self) -> None:
+        object.__setattr__(self, "contact_mm", float(self.contact_mm))
+        if not self.contact_mm > 0:
+            raise UsageError(f"--contact-mm {self.contact_mm}: must be > 0")
+
+
 class FHB(Source):
     name = "fhb"
     description = "FHB/FPHA: 6 subjects, 45 egocentric actions, 21-joint magnetic-sensor skeletons, 4 object poses"
@@ -110,33 +124,24 @@ class FHB(Source):
     id_columns = {"subject": "string", "action": "string", "sequence": "string", "frame": "int64", "object": "string"}
     index_columns = {"action_class": "int64"}
     PRESETS = PRESETS
+    Options = FHBOptions
 
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        self.options.setdefault("contact_mm", DEFAULT_CONTACT_MM)
-        if not self.root.is_dir():
-            raise UsageError(f"--root {self.root}: not a directory")
         if not (self.root / HAND_DIR).is_dir() or not (self.root / SPLIT_FILE).is_file():
             raise UsageError(f"--root {self.root}: not an FHB tree (needs {HAND_DIR}/ and {SPLIT_FILE})")
         if not (self.root / "Subjects_info").is_dir():
             raise UsageError(f"--root {self.root}: Subjects_info/ missing (frame counts come from it)")
-        if not self.options["contact_mm"] > 0:
-            raise UsageError(f"--contact-mm {self.options['contact_mm']}: must be > 0")
         present = [d for d in OBJECT_POSE_DIRS if (self.root / d).is_dir()]
         # Both names exist in the wild; with both present, v1 is the one FHB⁻ was defined on.
         self.object_pose_dir = present[0] if present else OBJECT_POSE_DIRS[0]
         if len(present) > 1:
             self.warnings.append(f"both {' and '.join(present)} exist; using {self.object_pose_dir}")
-        self.options["object_pose_dir"] = self.object_pose_dir
-        self.plan_rejects: list[dict] = []
+        self.derived["object_pose_dir"] = self.object_pose_dir
 
     @classmethod
     def cli_options(cls) -> list[CliOption]:
         return [CONTACT_MM_OPTION]  # shared with DexYCB, same meaning
-
-    @classmethod
-    def options_from_args(cls, args) -> dict:
-        return {"contact_mm": float(args.contact_mm)}
 
     # --- tree -----------------------------------------------------------------
     def split_file(self) -> dict[str, list[tuple[str, str, str, int]]]:
@@ -218,12 +223,12 @@ class FHB(Source):
         return geometry.rigid(R_DEPTH_TO_COLOUR @ M[:3, :3], (R_DEPTH_TO_COLOUR @ M[:3, 3] + T_DEPTH_TO_COLOUR_MM) / 1000.0)
 
     # --- planning -------------------------------------------------------------
-    def enumerate(self, preset: str) -> dict[str, list]:
-        p = self.PRESETS[preset].params
+    def enumerate(self, preset: Preset) -> Candidates:
+        p = preset.params
         halves = self.split_file()
         subjects = p.get("subjects")
         cols = {c: [] for c in ("key", "object_id", *self.id_columns, "_action_class")}
-        self.plan_rejects = []
+        rejects = []
         for half in p["halves"]:
             for subject, action, seq, cls in halves[half]:
                 if subjects is not None and subject not in subjects:
@@ -231,15 +236,15 @@ class FHB(Source):
                 ident = {"subject": subject, "action": action, "sequence": seq}
                 n = self.frame_counts(subject).get((action, seq))
                 if n is None:
-                    self.plan_rejects.append({"key": None, **ident, "reason": f"whole sequence skipped: not listed in "
+                    rejects.append({"key": None, **ident, "reason": f"whole sequence skipped: not listed in "
                                                                              f"Subjects_info/{subject}_info.txt"})
                     continue
                 if n == 0:
-                    self.plan_rejects.append({"key": None, **ident, "reason": "whole sequence skipped: 0 frames"})
+                    rejects.append({"key": None, **ident, "reason": "whole sequence skipped: 0 frames"})
                     continue
                 skel = self.root / HAND_DIR / subject / action / seq / "skeleton.txt"
                 if not skel.is_file():
-                    self.plan_rejects.append({"key": None, **ident,
+                    rejects.append({"key": None, **ident,
                                               "reason": f"whole sequence skipped: no hand annotation ({skel} missing)"})
                     continue
                 obj = OBJECT_ACTIONS.get(action, "")
@@ -251,37 +256,28 @@ class FHB(Source):
                 cols["frame"].extend(range(n))
                 cols["object"].extend([obj] * n)
                 cols["_action_class"].extend([cls] * n)
-        return cols
+        return Candidates(cols, private=("_action_class",), rejects=rejects)
 
-    def filter_stages(self, preset: str) -> list[dict]:
-        stages = []
-        for name in self.PRESETS[preset].filters:
-            params = {"contact_mm": self.options["contact_mm"], "points": "joints"} if name == "contact" else {}
-            if name == "no_milk":
-                params = {"excluded": list(self.PRESETS[preset].params["exclude_objects"])}
-            stages.append({"name": name, "params": params, "definition": _STAGE_DEFINITIONS[name]})
-        return stages
+    def filter_rows(self, preset: Preset, rows, objects) -> list[FilterOutcome]:
+        thr = self.options.contact_mm / 1000.0
 
-    def filter_rows(self, preset, rows, objects) -> list[FilterOutcome]:
-        names = self.PRESETS[preset].filters
-        excluded = self.PRESETS[preset].params.get("exclude_objects", ())
-        thr = self.options["contact_mm"] / 1000.0
+        def in_contact(row, pose):
+            if row["object"] not in objects:
+                raise SampleError(objects.info.get("failed", {}).get(row["object"])
+                                  or f"object model {row['object']} unavailable")
+            return objects.min_distance(row["object"], pose, self.skeleton(row)) <= thr
+
+        checks = {"object_pose": lambda row, pose: pose is not None,
+                  "no_milk": lambda row, pose: row["object"] not in dict(NO_MILK_STAGE.params)["excluded"],
+                  "contact": in_contact}
         out = []
         for row in rows:
             try:
                 passed = 0
                 pose = self.object_pose(row)
-                for name in names:
-                    if name == "object_pose" and pose is None:
+                for stage in preset.filters:
+                    if not checks[stage.name](row, pose):
                         break
-                    if name == "no_milk" and row["object"] in excluded:
-                        break
-                    if name == "contact":
-                        if row["object"] not in objects:
-                            raise SampleError(objects.info.get("failed", {}).get(row["object"])
-                                              or f"object model {row['object']} unavailable")
-                        if objects.min_distance(row["object"], pose, self.skeleton(row)) > thr:
-                            break
                     passed += 1
                 out.append(FilterOutcome(passed))
             except SampleError as e:
@@ -305,20 +301,13 @@ class FHB(Source):
             arrays["obj_pose"] = pose
         img = self._seq_dir("Video_files", row) / "color" / f"color_{row['frame']:04d}.jpeg"
         image = read_image(img)
-        try:
-            sample = schema.make_sample(key=row["key"], dataset=self.name, image=image,
-                                        ids={c: row[c] for c in self.id_columns}, side="right",
-                                        object_id=row["object"], arrays=arrays,
-                                        extra_meta={"action_class": int(row["_action_class"])})
-        except SampleError as e:
-            raise SampleError(f"{img}: {e}") from None
-        if (sample.width, sample.height) != IMAGE_SIZE:
-            raise SampleError(f"{img}: image is {sample.width}x{sample.height}, the colour intrinsics are for "
-                              "1920x1080 (use the full-resolution videos; --max-side downscales)")
-        return sample
+        return self.make_sample(row, img, IMAGE_SIZE, "the colour intrinsics are for 1920x1080 (use the "
+                                "full-resolution videos; --max-side downscales)",
+                                image=image, side="right", object_id=row["object"], arrays=arrays,
+                                extra_meta={"action_class": int(row["_action_class"])})
 
-    def manifest_extra(self, preset: str) -> dict:
-        p = self.PRESETS[preset].params
+    def manifest_extra(self, preset: Preset) -> dict:
+        p = preset.params
         return {"fhb": {"split_file": SPLIT_FILE, "halves": list(p["halves"]),
                         "subjects": list(p["subjects"]) if "subjects" in p else None,
                         "object_pose_dir": self.object_pose_dir,

@@ -11,14 +11,16 @@ frame without needing the MANO files.
 
 from __future__ import annotations
 
+import dataclasses
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hodata import conventions, geometry, safe_pickle, schema
 from hodata.errors import SampleError, UsageError
-from hodata.sources.base import CliOption, Preset, Source
+from hodata.sources.base import Candidates, CliOption, Preset, Source, SourceOptions
 from hodata.sources.reading import checked_array, load_pickle_dict, read_image
 
 IMAGE_SIZE = (640, 480)
@@ -88,6 +90,11 @@ MANO_TO_CAM = geometry.rigid(C, np.zeros(3))
 _LINE = re.compile(r"^([A-Za-z0-9]+)/(\d{4})$")
 
 
+@dataclass(frozen=True)
+class HO3DOptions(SourceOptions):
+    ycb_models: str | None = None  # default: ROOT/models
+
+
 class HO3D(Source):
     name = "ho3d"
     description = "HO-3D v2: 68 sequences of one right hand with 10 YCB objects, 640x480 PNG, MANO and object poses"
@@ -95,30 +102,24 @@ class HO3D(Source):
                "derived from it, in whole or in part, is not allowed without permission. Cite HOnnotate (CVPR 2020).")
     id_columns = {"sequence": "string", "frame": "string"}
     PRESETS = PRESETS
+    Options = HO3DOptions
     mano_capable = True
 
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        if not self.root.is_dir():
-            raise UsageError(f"--root {self.root}: not a directory")
         if not any((self.root / d).is_dir() for d in LIST_FILES) or not any(
                 (self.root / f).is_file() for f in LIST_FILES.values()):
             raise UsageError(f"--root {self.root}: not an HO-3D tree (needs train/ or evaluation/ and train.txt "
                              "or evaluation.txt)")
-        models = self.options.get("ycb_models")
+        models = self.options.ycb_models
         self.models_dir = Path(models) if models else self.root / "models"
-        self.options["ycb_models"] = str(self.models_dir)
-        self.plan_rejects: list[dict] = []
+        self.options = dataclasses.replace(self.options, ycb_models=str(self.models_dir))
         self._first_object: dict[str, str] = {}
 
     @classmethod
     def cli_options(cls) -> list[CliOption]:
         return [CliOption("--ycb-models", type=Path, default=None,
                           help="YCB models folder with <objName>/textured_simple.obj (default: ROOT/models)")]
-
-    @classmethod
-    def options_from_args(cls, args) -> dict:
-        return {"ycb_models": str(args.ycb_models) if args.ycb_models else None}
 
     # --- planning -------------------------------------------------------------
     def list_lines(self, folder: str) -> list[tuple[str, str]]:
@@ -155,13 +156,12 @@ class HO3D(Source):
             self._first_object[sequence] = name
         return self._first_object[sequence]
 
-    def enumerate(self, preset: str) -> dict[str, list]:
-        p = self.PRESETS[preset].params
+    def enumerate(self, preset: Preset) -> Candidates:
+        p = preset.params
         folder = p["list"]
         lines = self.list_lines(folder)
         only, exclude = p.get("only_captures"), p.get("exclude_captures")
         cols = {c: [] for c in ("key", "object_id", "sequence", "frame", "_folder")}
-        self.plan_rejects = []
         for seq, frame in lines:
             cap = capture_of(seq)
             if (only is not None and cap not in only) or (exclude is not None and cap in exclude):
@@ -171,7 +171,7 @@ class HO3D(Source):
             cols["sequence"].append(seq)
             cols["frame"].append(frame)
             cols["_folder"].append(folder)
-        return cols
+        return Candidates(cols, private=("_folder",))
 
     def object_paths(self, object_ids) -> dict[str, Path]:
         return {o: self.models_dir / o / "textured_simple.obj" for o in object_ids}
@@ -225,22 +225,14 @@ class HO3D(Source):
                 arrays["hand_verts"] = verts
         img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']}.png"
         image = read_image(img_path)
-        try:
-            sample = schema.make_sample(
-                key=row["key"], dataset=self.name, image=image,
-                ids={c: row[c] for c in self.id_columns}, side="right", object_id=obj_name, arrays=arrays,
-                mano_convention="none" if evaluation else "ho3d_aa48", extra_meta=extra)
-        except SampleError as e:
-            raise SampleError(f"{img_path}: {e}") from None
-        if (sample.width, sample.height) != IMAGE_SIZE:
-            raise SampleError(f"{img_path}: image is {sample.width}x{sample.height}, expected "
-                              f"{IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HO-3D v2)")
-        return sample
+        return self.make_sample(row, img_path, IMAGE_SIZE, f"expected {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HO-3D v2)",
+                                image=image, side="right", object_id=obj_name, arrays=arrays,
+                                mano_convention="none" if evaluation else "ho3d_aa48", extra_meta=extra)
 
-    def manifest_extra(self, preset: str) -> dict:
-        p = self.PRESETS[preset].params
+    def manifest_extra(self, preset: Preset) -> dict:
+        p = preset.params
         return {"ho3d": {"version": "v2", "list_file": LIST_FILES[p["list"]],
-                         "validation_captures": list(VALIDATION_CAPTURES) if preset.startswith("capture-") else None,
+                         "validation_captures": list(VALIDATION_CAPTURES) if preset.name.startswith("capture-") else None,
                          "native_frame": "OpenGL camera, converted with C = diag(1, -1, -1)",
                          "native_joint_order": "HO-3D (MANO 16 + tips), reordered with "
                                                f"{list(conventions.HO3D_TO_STANDARD)}",

@@ -11,13 +11,14 @@ not done here).
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hodata import conventions, geometry, images, schema
 from hodata.errors import SampleError, UsageError
-from hodata.sources.base import CliOption, Preset, Source
+from hodata.sources.base import Candidates, CliOption, Preset, Source, SourceOptions
 from hodata.sources.reading import checked_array, load_pickle_dict, read_image
 
 IMAGE_SIZE = (256, 256)
@@ -57,6 +58,24 @@ def decode_depth(v: np.ndarray, far: float, near: float) -> np.ndarray:
     return d
 
 
+@dataclass(frozen=True)
+class ObManOptions(SourceOptions):
+    shapenet_root: str | None = None  # required
+    categories: tuple[str, ...] = ()  # names or synset ids on input; names, in synset order, once checked
+
+    def check(self) -> None:
+        if not self.shapenet_root:
+            raise UsageError("--shapenet-root is required for obman (the ShapeNetCore.v2 folder)")
+        cats = self.categories
+        if isinstance(cats, str):
+            cats = [c.strip() for c in cats.split(",") if c.strip()]
+        unknown = [c for c in cats if c not in CATEGORIES and c not in CATEGORY_OF]
+        if unknown:
+            raise UsageError(f"--categories {','.join(unknown)}: unknown (choose from {', '.join(CATEGORIES)} "
+                             "or their synset ids)")
+        object.__setattr__(self, "categories", tuple(CATEGORY_OF[s] for s in sorted({CATEGORIES.get(c, c) for c in cats})))
+
+
 class ObMan(Source):
     name = "obman"
     description = "ObMan: synthetic renders of a MANO-topology right hand grasping ShapeNet objects, 256x256"
@@ -67,30 +86,17 @@ class ObMan(Source):
                      "grasp_quality": "float32", "grasp_epsilon": "float32", "grasp_volume": "float32",
                      "obj_scale": "float32"}
     PRESETS = PRESETS
+    Options = ObManOptions
     extras_supported = ("depth", "seg")
 
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        if not self.root.is_dir():
-            raise UsageError(f"--root {self.root}: not a directory")
         if not any((self.root / s / "meta").is_dir() for s in SPLITS):
             raise UsageError(f"--root {self.root}: not an ObMan tree (no train/, val/ or test/ with meta/)")
-        sn = self.options.get("shapenet_root")
-        if not sn:
-            raise UsageError("--shapenet-root is required for obman (the ShapeNetCore.v2 folder)")
-        self.shapenet_root = Path(sn)
+        self.shapenet_root = Path(self.options.shapenet_root)
         if not self.shapenet_root.is_dir():
             raise UsageError(f"--shapenet-root {self.shapenet_root}: not a directory")
-        cats = self.options.get("categories") or []
-        unknown = [c for c in cats if c not in CATEGORIES and c not in CATEGORY_OF]
-        if unknown:
-            raise UsageError(f"--categories {','.join(unknown)}: unknown (choose from {', '.join(CATEGORIES)} "
-                             "or their synset ids)")
-        self.synsets = sorted({CATEGORIES.get(c, c) for c in cats})
-        self.options["categories"] = [CATEGORY_OF[s] for s in self.synsets]
-        self.options["shapenet_root"] = str(self.shapenet_root)
-        self.plan_rejects: list[dict] = []
-        self.enumerate_stages: list[dict] = []
+        self.synsets = [CATEGORIES[c] for c in self.options.categories]
 
     @classmethod
     def cli_options(cls) -> list[CliOption]:
@@ -99,11 +105,6 @@ class ObMan(Source):
                                "absolute obj_path prefix of the meta files"),
                 CliOption("--categories", default="",
                           help=f"keep only these object categories, comma-separated ({', '.join(CATEGORIES)})")]
-
-    @classmethod
-    def options_from_args(cls, args) -> dict:
-        return {"shapenet_root": str(args.shapenet_root) if args.shapenet_root else None,
-                "categories": [c.strip() for c in args.categories.split(",") if c.strip()]}
 
     # --- planning -------------------------------------------------------------
     def _meta_path(self, split: str, sample_id: str) -> Path:
@@ -121,20 +122,20 @@ class ObMan(Source):
             raise SampleError(f"{path}: class_id {cls_id!r} / sample_id {model_id!r} are not ShapeNet ids")
         return cls_id, model_id
 
-    def enumerate(self, preset: str) -> dict[str, list]:
-        split = preset
+    def enumerate(self, preset: Preset) -> Candidates:
+        split = preset.name
         meta_dir = self.root / split / "meta"
         if not meta_dir.is_dir():
             raise UsageError(f"--root {self.root}: {split}/meta missing")
         ids = sorted(m.group(1) for m in map(_ID.match, (p.name for p in meta_dir.iterdir())) if m)
         cols = {c: [] for c in ("key", "object_id", "sample_id", "_split", "_class_id")}
-        self.plan_rejects = []
+        rejects = []
         for sid in ids:
             path = self._meta_path(split, sid)
             try:
                 cls_id, model_id = self._object_of(self._load_meta(path), path)
             except SampleError as e:
-                self.plan_rejects.append({"key": f"obman_{split}_{sid}", "sample_id": sid, "reason": str(e)})
+                rejects.append({"key": f"obman_{split}_{sid}", "sample_id": sid, "reason": str(e)})
                 continue
             if self.synsets and cls_id not in self.synsets:
                 continue
@@ -143,13 +144,12 @@ class ObMan(Source):
             cols["sample_id"].append(sid)
             cols["_split"].append(split)
             cols["_class_id"].append(cls_id)
-        self.enumerated_total = len(ids)
-        self.enumerate_stages = []
+        stages = []
         if self.synsets:
-            self.enumerate_stages.append({
-                "stage": "categories", "params": {"categories": self.options["categories"], "synsets": self.synsets},
-                "definition": "meta class_id is one of the synsets", "count": len(cols["key"])})
-        return cols
+            stages.append({"stage": "categories",
+                           "params": {"categories": list(self.options.categories), "synsets": self.synsets},
+                           "definition": "meta class_id is one of the synsets", "count": len(cols["key"])})
+        return Candidates(cols, private=("_split", "_class_id"), rejects=rejects, stages=stages, total=len(ids))
 
     def object_paths(self, object_ids) -> dict[str, Path]:
         paths = {}
@@ -209,15 +209,9 @@ class ObMan(Source):
             extra_bytes["depth"] = self._depth_png(split, sid, meta, path)
         if "seg" in extras:
             extra_bytes["seg"] = self._seg_png(split, sid)
-        try:
-            sample = schema.make_sample(key=row["key"], dataset=self.name, image=image, ids={"sample_id": sid},
-                                        side="right", object_id=row["object_id"], arrays=arrays,
-                                        mano_convention="obman_grasp_aa48", extras=extra_bytes, extra_meta=extra)
-        except SampleError as e:
-            raise SampleError(f"{img_path}: {e}") from None
-        if (sample.width, sample.height) != IMAGE_SIZE:
-            raise SampleError(f"{img_path}: image is {sample.width}x{sample.height}, expected 256x256")
-        return sample
+        return self.make_sample(row, img_path, IMAGE_SIZE, "expected 256x256", image=image, side="right",
+                                object_id=row["object_id"], arrays=arrays, mano_convention="obman_grasp_aa48",
+                                extras=extra_bytes, extra_meta=extra)
 
     def _read_3ch(self, path: Path) -> np.ndarray:
         img = images.decode(read_image(path, "file"))
@@ -245,7 +239,7 @@ class ObMan(Source):
         seg[np.isin(full, SEGM_HAND)] = 255
         return images.encode_png(seg)
 
-    def manifest_extra(self, preset: str) -> dict:
+    def manifest_extra(self, preset: Preset) -> dict:
         return {"obman": {"intrinsics": "fx = fy = 480, cx = cy = 128 (256x256)",
                           "native_frame": "Blender camera, converted with cam_extr = diag(1, -1, -1)",
                           "object_pose": "diag(cam_extr, 1) @ affine_transform (scale inside; obj_scale not re-applied)",

@@ -7,6 +7,7 @@ import pickle
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from hodata import images, safe_pickle
 from hodata.errors import SampleError
@@ -74,3 +75,17 @@ def checked_array(mapping: dict, key: str, shapes, where) -> np.ndarray:
     if not np.isfinite(a).all():
         raise SampleError(f"{where}: {key} contains NaN/inf")
     return a
+
+
+def read_yaml(path: Path) -> dict:
+    """A YAML mapping (safe loader: plain data only)."""
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except FileNotFoundError:
+        raise SampleError(f"missing {path}") from None
+    except (OSError, yaml.YAMLError) as e:
+        raise SampleError(f"unreadable {path} ({type(e).__name__})") from None
+    if not isinstance(data, dict):
+        raise SampleError(f"{path} is not a YAML mapping")
+    return data

@@ -1,0 +1,112 @@
+"""Once every shard is done: the index, the rejects, the wids shard index and the manifest,
+streamed shard by shard (memory ~ one shard), and the one-line summary of the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from hodata import __version__, schema
+from hodata.conversion.options import ConvertOptions, image_options
+from hodata.conversion.plan import Plan, json_bytes, write_parquet
+from hodata.files import atomic_write_bytes, sha256_file, temp_path
+from hodata.output import INDEX, MANIFEST, OBJECTS, OBJECTS_INFO, REJECTS, SHARDINDEX, shard_name, stats_name
+from hodata.sources.base import Preset, Source
+
+
+def _arrow_table(rows: list[dict], columns: dict[str, str]) -> pa.Table:
+    arrays = {c: pa.array([r.get(c) for r in rows], type=pa.type_for_alias(t)) for c, t in columns.items()}
+    return pa.table(arrays)
+
+
+def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, plan: Plan, n_shards: int,
+             dry_run: bool) -> None:
+    table = plan.table
+    rejects_tmp = temp_path(out / REJECTS)
+    shards = []
+    written = 0
+    with open(rejects_tmp, "wb") as rej:
+        for r in plan.rejects:
+            rej.write(schema.dumps_json(r) + b"\n")
+        n_rejected = len(plan.rejects)
+        if dry_run:
+            shard_col = pa.array([shard_name(opts.name, i // opts.shard_size) for i in range(table.num_rows)])
+            write_parquet(table.append_column("shard", shard_col), out / INDEX)
+        else:
+            cols = {"key": "string", "plan_index": "int64", "source_index": "int64", "object_id": "string",
+                    **source.id_columns, "shard": "string", **source.index_columns, **schema.SUMMARY_COLUMNS}
+            arrow_schema = pa.schema([(c, pa.type_for_alias(t)) for c, t in cols.items()])
+            index_tmp = temp_path(out / INDEX)
+            with pq.ParquetWriter(index_tmp, arrow_schema, compression="zstd") as pw:
+                for i in range(n_shards):
+                    st = json.loads((out / stats_name(opts.name, i)).read_text())
+                    for r in st["rows"]:
+                        r["shard"] = st["shard"]
+                    if st["rows"]:
+                        pw.write_table(_arrow_table(st["rows"], cols))
+                    for r in st["rejects"]:
+                        rej.write(schema.dumps_json(r) + b"\n")
+                    n_rejected += len(st["rejects"])
+                    written += st["count"]
+                    shards.append({"name": st["shard"], "sha256": st["sha256"], "bytes": st["bytes"],
+                                   "samples": st["count"], "planned": st["planned"]})
+            os.replace(index_tmp, out / INDEX)
+            atomic_write_bytes(out / SHARDINDEX, json_bytes({
+                "__kind__": "wids-shard-index-v1", "wids_version": 1, "name": opts.name,
+                "shardlist": [{"url": s["name"], "nsamples": s["samples"], "filesize": s["bytes"],
+                               "sha256": s["sha256"]} for s in shards]}))
+        rej.flush()
+        os.fsync(rej.fileno())
+    os.replace(rejects_tmp, out / REJECTS)
+    funnel = plan.funnel
+    counts = {"enumerated": funnel[0]["count"], "after_filters": table.num_rows,
+              "rejected": n_rejected, "written": written}
+    tinfo = json.loads((out / OBJECTS_INFO).read_text()) if (out / OBJECTS_INFO).exists() else {}
+    manifest = {
+        "tool": "hodata", "tool_version": __version__, "schema_version": schema.SCHEMA_VERSION,
+        "dataset": source.name, "preset": preset.name, "preset_description": preset.description,
+        "official_size": preset.official_size, "name": opts.name,
+        "source_root": str(source.root.resolve()), "licence": source.licence, "dry_run": dry_run,
+        "options": source.fingerprint(), "extras": sorted(opts.extras),
+        "images": image_options(opts),
+        "conventions": {"camera": "OpenCV (x right, y down, z forward)", "units": "metres; pixels for 2D and K",
+                        "joints": "21, standard order (0 wrist; 1-4 thumb; 5-8 index; 9-12 middle; 13-16 ring; "
+                                  "17-20 little)",
+                        "missing": "NaN arrays; flags in meta.json"},
+        "fields": {f.name: {"shape": list(f.shape), "dtype": "float32", "unit": f.unit, "description": f.description}
+                   for f in schema.ARRAY_FIELDS},
+        "id_columns": dict(source.id_columns), "index_columns": dict(source.index_columns),
+        "filters": funnel, "counts": counts, "warnings": source.warnings,
+        "objects": {"file": OBJECTS, "count": len(tinfo.get("objects", {})),
+                    "sha256": sha256_file(out / OBJECTS) if (out / OBJECTS).exists() else None,
+                    "surface_points": tinfo.get("surface_points"), "failed": tinfo.get("failed", {})},
+        "shard_size": opts.shard_size, "num_shards": len(shards), "shards": shards,
+        **source.manifest_extra(preset),
+    }
+    atomic_write_bytes(out / MANIFEST, json_bytes(manifest))
+
+
+def summary(out: Path, source: Source, preset: Preset, plan: Plan, n_shards: int, t0: float, dry_run: bool) -> dict:
+    m = json.loads((out / MANIFEST).read_text())
+    c = m["counts"]
+    dt = time.time() - t0
+    filtered = c["enumerated"] - c["after_filters"] - (plan.funnel[0].get("rejected_while_filtering", 0))
+    name = f"{source.name} {preset.name}"
+    if dry_run:
+        line = (f"{name}: plan of {c['after_filters']} samples in {n_shards} shards "
+                f"({c['enumerated']} enumerated, {filtered} filtered out, {c['rejected']} rejected) -> {out}/{INDEX}")
+    else:
+        line = (f"{name}: {c['written']} samples in {m['num_shards']} shards, {c['rejected']} rejected, "
+                f"{filtered} filtered out -> {out} ({dt:.1f} s)")
+    official = m.get("official_size")
+    if official:
+        n = c["after_filters"] if dry_run else c["written"]
+        line += f"; official size {official:,}" + ("" if n == official else f" ({n - official:+,})")
+    if c["rejected"]:
+        line += f"; reasons in {out / REJECTS}"
+    return {"complete": True, "line": line, "counts": c, "out": str(out), "seconds": dt}
