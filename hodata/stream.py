@@ -2,12 +2,11 @@
 evaluation and resumption. Needs torch (``hodata[train]``).
 
 ``make_loader(LoaderConfig(dirs=[...], mode="train" | "eval", ...))`` returns an iterable of
-batches (dicts of tensors). Every batch holds, per sample: ``image`` (3, S, S) **uint8** RGB
-(``to_device`` moves a batch to the model's device and makes it float RGB − 0.5 there),
-``K`` of the crop, ``joints3d`` / ``joints3d_rel`` (root-relative) / ``joints2d`` (crop pixels),
-``hand_verts``, ``obj_points`` (object-table surface points posed in the camera frame), the MANO
-arrays, masks (``has_*``, 0/1 floats; masked values are 0, never NaN), and ``key``,
-``dataset``, ``object_id``.
+batches: dicts of tensors whose keys, shapes and frames are the contract in ``hodata.batch``
+(``image`` is (B, 3, S, S) **uint8** RGB; ``to_device`` moves a batch to the model's device and
+makes it float RGB − 0.5 there; masked values are 0, never NaN). The stream's stages (draw,
+mix, shuffle, skip, batch) are the plain generators of ``hodata.stages``; one sample's crop is
+``hodata.crops`` (numpy only); rank and world size come from ``hodata.ranks``.
 
 * **train**: every rank draws shards with replacement from a generator seeded by (seed, rank,
   worker), shuffles *undecoded* samples in a buffer, decodes, augments (crop centre/scale/
@@ -27,7 +26,6 @@ arrays, masks (``has_*``, 0/1 floats; masked values are 0, never NaN), and ``key
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
 import random
@@ -37,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hodata import schema
+from hodata import schema, stages
 from hodata.crops import crop_transform, decode_for_crop, process  # noqa: F401 (re-exported)
 from hodata.errors import UsageError
 from hodata.output import Output
@@ -139,8 +137,7 @@ class _TrainStream(torch.utils.data.IterableDataset):
         draws keep yielding nothing (every shard unreadable) raises instead of spinning."""
         shards = self.outputs[oi].shards
         empty = 0
-        while True:
-            path, _ = shards[rng.randrange(len(shards))]
+        for path, _ in stages.draw_with_replacement(shards, rng):
             n = 0
             for item in _tar_samples(path, self.bad):
                 n += 1
@@ -150,50 +147,16 @@ class _TrainStream(torch.utils.data.IterableDataset):
                 raise UsageError(f"{self.outputs[oi].dir}: {empty} shard draws in a row gave no readable sample; "
                                  "the output is damaged (run hodata verify)")
 
-    def __iter__(self):
+    def _decoded(self, numbered, wid: int):
+        """Crops of (position, (output, (key, fields))) items; a sample that fails is skipped and
+        counted, and an output whose samples keep failing raises."""
         cfg = self.cfg
-        wid, nw = _worker()
-        base = (cfg.seed, self.rank, self.world, wid, nw)
-        # str seeds: random.Random hashes them with SHA-512, stable across processes and runs.
-        streams = [self._raw(i, random.Random(f"{base}-{i}-shards")) for i in range(len(self.outputs))]
-        mix = random.Random(f"{base}-mix")
-        cum = np.cumsum(self.probs).tolist()
-        buf_rng = random.Random(f"{base}-shuffle")
-        buffer: list = []
-
-        def mixed():
-            while True:
-                oi = 0 if len(streams) == 1 else min(bisect.bisect_right(cum, mix.random()), len(streams) - 1)
-                key, fields = next(streams[oi])
-                yield oi, key, fields
-
-        def shuffled():
-            src = mixed()
-            for item in src:
-                buffer.append(item)
-                if len(buffer) >= cfg.shuffle_buffer:
-                    j = buf_rng.randrange(len(buffer))
-                    buffer[j], buffer[-1] = buffer[-1], buffer[j]
-                    yield buffer.pop()
-
-        # Resume: global batch g comes from worker g % nw (the DataLoader's round robin). Every
-        # worker skips floor(S / nw) batches undecoded; the loader drops the remaining S % nw.
-        B = cfg.batch_size
-        skip = (cfg.start_step // nw) * B
-        counter = 0
-        batch = []
         failures = [0] * len(self.outputs)
-        for oi, key, fields in shuffled():
-            n = counter
-            counter += 1
-            if n < skip:
-                continue
+        for n, (oi, (key, fields)) in numbered:
             rng = np.random.default_rng([cfg.seed, self.rank, wid, n]) if cfg.augment else None
             prng = np.random.default_rng([cfg.seed, self.rank, wid, n, 1])
             try:
-                sample = schema.decode(fields)
-                batch.append(process(sample, self.outputs[oi].objects(), cfg, rng, prng))
-                failures[oi] = 0
+                item = process(schema.decode(fields), self.outputs[oi].objects(), cfg, rng, prng)
             except Exception as e:  # noqa: BLE001 - one bad sample never ends the epoch
                 _bad(self.bad, f"{self.outputs[oi].dir}:{key}", e)
                 failures[oi] += 1
@@ -201,11 +164,26 @@ class _TrainStream(torch.utils.data.IterableDataset):
                     raise UsageError(f"{self.outputs[oi].dir}: {failures[oi]} samples in a row could not be "
                                      f"decoded (last: {key}: {type(e).__name__}: {e}); no batch can be made") from None
                 continue
-            if len(batch) == B:
-                out = collate(batch)
-                out["bad_samples"] = torch.tensor(self.bad[0])
-                yield out
-                batch = []
+            failures[oi] = 0
+            yield item
+
+    def _collate(self, items: list[dict]) -> dict:
+        out = collate(items)
+        out["bad_samples"] = torch.tensor(self.bad[0])
+        return out
+
+    def __iter__(self):
+        cfg = self.cfg
+        wid, nw = _worker()
+        base = (cfg.seed, self.rank, self.world, wid, nw)
+        # str seeds: random.Random hashes them with SHA-512, stable across processes and runs.
+        streams = [self._raw(i, random.Random(f"{base}-{i}-shards")) for i in range(len(self.outputs))]
+        mixed = stages.mix(streams, self.probs.tolist(), random.Random(f"{base}-mix"))
+        shuffled = stages.shuffle(mixed, cfg.shuffle_buffer, random.Random(f"{base}-shuffle"))
+        # Resume: global batch g comes from worker g % nw (the DataLoader's round robin). Every
+        # worker skips floor(S / nw) batches undecoded; the loader drops the remaining S % nw.
+        numbered = stages.skip(shuffled, (cfg.start_step // nw) * cfg.batch_size)
+        yield from stages.batched(self._decoded(numbered, wid), cfg.batch_size, self._collate)
 
 
 class _EvalSamples(torch.utils.data.Dataset):

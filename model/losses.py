@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import torch
 
+from hodata.batch import Batch
+
 MM = 1000.0
 
 
@@ -15,7 +17,7 @@ def _masked_mean(per_sample: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (per_sample * m).sum() / m.sum().clamp_min(1.0)
 
 
-def hand_losses(pred: dict, batch: dict) -> dict:
+def hand_losses(pred: dict, batch: Batch) -> dict:
     gt_j = batch["joints3d_rel"] * MM
     j = ((pred["joints"] * MM - gt_j) ** 2).sum(-1).mean(-1)
     gt_v = (batch["hand_verts"] - batch["root3d"][:, None]) * MM
@@ -30,7 +32,7 @@ def chamfer_squared(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return d.min(2).values.mean(1) + d.min(1).values.mean(1)
 
 
-def object_loss(pred: dict, batch: dict) -> torch.Tensor:
+def object_loss(pred: dict, batch: Batch) -> torch.Tensor:
     gt = (batch["obj_points"] - batch["root3d"][:, None]) * MM
     c = chamfer_squared(pred["verts"] * MM, gt)
     return _masked_mean(c, batch["has_obj_points"] * batch["has_root3d"])

@@ -10,10 +10,13 @@ hand is a right hand with MANO's face orientation.
 
 from __future__ import annotations
 
+from typing import Iterable
+
 import numpy as np
 import torch
 
 from hodata import metrics
+from hodata.batch import Batch
 
 THRESHOLDS_MM = np.linspace(0, 50, 100)
 PCK_AT_MM = (20.0, 25.0)
@@ -45,7 +48,7 @@ def _gather(res: dict) -> dict:
     return out
 
 
-def predict(net, loader, device="cpu", max_batches: int | None = None, contact: bool = False,
+def predict(net, loader: Iterable[Batch], device="cpu", max_batches: int | None = None, contact: bool = False,
             keep_meshes: bool = False, autocast_dtype=None) -> dict:
     """Run ``net`` over ``loader`` (eval mode, no gradients) on ``device``. Returns arrays over the
     samples: keys, root-relative joints (and meshes with ``keep_meshes``) in the sample's frame,

@@ -351,3 +351,30 @@ def test_decode_sample_with_plain_webdataset_and_wids(dex_tree, tmp_path):
     assert w0["__key__"] == g["__key__"]
     np.testing.assert_array_equal(w0["depth"], g["depth"])
     np.testing.assert_array_equal(w0["joints3d"], g["joints3d"])
+
+
+def test_batches_keep_the_documented_contract(outs):
+    """Every key of a train and an eval batch is declared in hodata.batch.Batch, with the
+    documented shape and dtype; nothing is NaN."""
+    from hodata.batch import MASK_KEYS, STRING_KEYS, Batch
+
+    B, S, P = 4, 64, 50
+    shapes = {"image": (B, 3, S, S), "K": (B, 3, 3), "crop_rotation": (B, 3, 3), "joints3d": (B, 21, 3),
+              "joints3d_rel": (B, 21, 3), "root3d": (B, 3), "joints2d": (B, 21, 2), "hand_verts": (B, 778, 3),
+              "obj_points": (B, P, 3), "mano_pose": (B, 48), "mano_betas": (B, 10), "mano_trans": (B, 3),
+              "mano_to_cam": (B, 4, 4), "flipped": (B,), "index": (B,), "bad_samples": (),
+              **{k: (B,) for k in MASK_KEYS}}
+    assert set(shapes) | set(STRING_KEYS) == set(Batch.__annotations__)
+    base = dict(dirs=[outs / "s0-val"], batch_size=B, crop_size=S, object_points=P, num_workers=0)
+    train = next(iter(make_loader(LoaderConfig(**base, epoch_batches=1, shuffle_buffer=4))))
+    ev = next(iter(make_loader(LoaderConfig(**base, mode="eval"))))
+    assert set(ev) == set(Batch.__annotations__) and set(train) == set(Batch.__annotations__) - {"index"}
+    for batch in (train, ev):
+        for k, v in batch.items():
+            if k in STRING_KEYS:
+                assert isinstance(v, list) and len(v) == B and all(isinstance(x, str) for x in v), k
+                continue
+            assert tuple(v.shape) == shapes[k], k
+            assert v.dtype == {"image": torch.uint8, "index": torch.int64, "bad_samples": torch.int64}.get(
+                k, torch.float32), k
+            assert not torch.isnan(v.float()).any(), k
