@@ -60,3 +60,27 @@ def shard_hashes(out: Path) -> dict:
     import hashlib
 
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(Path(out).glob("*.tar"))}
+
+
+def jpeg_bytes(w, h):
+    """A grey w x h JPEG."""
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.full((h, w, 3), 128, np.uint8))
+    return buf.tobytes()
+
+
+def png_bytes(w, h, dtype=np.uint8):
+    """A black one-channel w x h PNG of ``dtype``."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.zeros((h, w), dtype))
+    return buf.tobytes()
+
+
+def schema_sample(**arrays):
+    """A 64 x 48 schema sample with the given arrays."""
+    from hodata import schema
+
+    return schema.make_sample(key="k_1", dataset="t", image=jpeg_bytes(64, 48), ids={"a": 1}, side="right",
+                              object_id="obj", arrays=arrays)

@@ -1,0 +1,44 @@
+"""What runs without the training extras (no torch) and how progress is reported."""
+
+
+def test_convert_verify_stats_work_without_torch(tmp_path):
+    import subprocess
+    import sys
+
+    from hodata.synthetic import ho3d
+
+    ho3d.generate(tmp_path / "HO3D", frames_per_sequence=1)
+    code = ("import sys; sys.modules['torch'] = None  # importing torch now fails\n"
+            "from hodata.cli import main\n"
+            f"r = tmp = {str(tmp_path)!r}\n"
+            "codes = [main(['convert', '--dataset', 'ho3d', '--root', r + '/HO3D', '--split', 'train', '--out', r + '/o',"
+            " '--no-progress', '--workers', '1']), main(['verify', r + '/o']), main(['stats', r + '/o', '--out', r + '/rep'])]\n"
+            # the crop geometry needs no torch either: crop one converted sample
+            "from hodata.output import Output; from hodata.crops import process; import numpy as np\n"
+            "o = Output.open(r + '/o'); k = o.index(['key']).column('key')[0].as_py()\n"
+            "class C: crop_size, crop_scale, color_jitter, flip_left, object_points, reduced_decode = 64, 2.2, (), False, 8, True\n"
+            "x = process(o.sample(k), o.objects(), C, None, np.random.default_rng(0))\n"
+            "codes.append(0 if x['image'].shape == (3, 64, 64) else 1)\n"
+            "sys.exit(max(codes))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "rep" / "report.html").is_file()
+
+
+def test_progress_is_plain_lines_when_not_a_terminal():
+    import io
+
+    from hodata.progress import _Lines, progress
+
+    buf = io.StringIO()  # not a TTY
+    bar = progress(10, "convert x", "sample", file=buf)
+    assert isinstance(bar, _Lines)
+    bar.every = 0.0
+    for _ in range(3):
+        bar.update(2)
+    bar.close()
+    lines = buf.getvalue().splitlines()
+    assert lines and "\r" not in buf.getvalue() and lines[0].startswith("convert x: 2/10 samples (20 %)")
+    quiet = io.StringIO()
+    progress(10, "x", file=quiet, enabled=False).update(5)
+    assert quiet.getvalue() == ""

@@ -1,0 +1,66 @@
+"""The sample schema and image headers against hand-computed values."""
+
+import numpy as np
+import pytest
+
+from hodata import images, schema
+from hodata.errors import SampleError
+from helpers import jpeg_bytes, png_bytes, schema_sample
+
+
+@pytest.mark.parametrize("w,h", [(640, 480), (256, 256), (33, 17)])
+def test_image_size_from_header(w, h):
+    assert images.probe(jpeg_bytes(w, h)) == ("jpg", w, h)
+    assert images.probe(png_bytes(w, h)) == ("png", w, h)
+    assert images.probe(png_bytes(w, h, np.uint16)) == ("png", w, h)
+
+
+def test_truncated_images_are_detected():
+    for data in (jpeg_bytes(64, 48), png_bytes(64, 48)):
+        with pytest.raises(SampleError, match="truncated"):
+            images.probe(data[:-20])
+    with pytest.raises(SampleError, match="empty"):
+        images.probe(b"")
+
+
+def test_encode_decode_round_trip():
+    j3 = np.random.default_rng(0).normal(size=(21, 3)) * 0.05 + [0, 0, 1]
+    s = schema_sample(joints3d=j3, intrinsics=np.eye(3), obj_pose=np.eye(4))
+    fields = schema.encode(s)
+    fields.pop("__key__")
+    back = schema.decode(fields)
+    assert np.array_equal(back.arrays["joints3d"], j3.astype(np.float32))
+    assert back.flags == {"has_hand3d": True, "has_root3d": True, "has_hand2d": False, "has_hand_verts": False,
+                          "has_mano": False, "has_obj_pose": True}
+    assert np.isnan(back.arrays["hand_verts"]).all() and back.arrays["hand_verts"].shape == (778, 3)
+    assert (back.width, back.height, back.image_format) == (64, 48, "jpg")
+    assert set(fields) == {"rgb.jpg", "meta.json"} | {f"{f.name}.npy" for f in schema.ARRAY_FIELDS}
+
+
+def test_root_only_joints_are_allowed_partial_nan_is_not():
+    j = np.full((21, 3), np.nan)
+    j[0] = [0.1, 0.0, 0.5]
+    s = schema_sample(joints3d=j, intrinsics=np.eye(3))
+    assert s.flags["has_root3d"] and not s.flags["has_hand3d"]
+    j[5] = [0, 0, 1]
+    with pytest.raises(SampleError, match="root-only"):
+        schema_sample(joints3d=j, intrinsics=np.eye(3))
+    p = np.eye(4)
+    p[0, 0] = np.nan
+    with pytest.raises(SampleError, match="partly NaN"):
+        schema_sample(obj_pose=p, intrinsics=np.eye(3))
+    with pytest.raises(SampleError, match="shape"):
+        schema_sample(joints3d=np.zeros((20, 3)), intrinsics=np.eye(3))
+
+
+def test_bad_pose_and_key_are_caught():
+    with pytest.raises(SampleError, match="orthonormal rotation"):
+        schema_sample(obj_pose=np.diag([2.0, 1, 1, 1]), intrinsics=np.eye(3))
+    with pytest.raises(SampleError, match="dot"):
+        schema.make_sample(key="a.b", dataset="t", image=jpeg_bytes(8, 8), ids={}, side="right", arrays={"intrinsics": np.eye(3)})
+
+
+def test_hand_bbox_from_joints():
+    j2 = np.array([[10.0 + i, 20.0 - i] for i in range(21)])
+    s = schema_sample(joints2d=j2, intrinsics=np.eye(3))
+    assert np.allclose(s.arrays["hand_bbox"], [10, 0, 30, 20])
