@@ -209,7 +209,10 @@ def test_inspect_generate_and_interrupt_give_one_line_not_a_traceback(dex_tree, 
     # Ctrl-C during a 2-worker conversion: one line from the main process, no worker traces
     cmd = [sys.executable, "-m", "hodata", "convert", "--dataset", "dexycb", "--root", str(dex_tree), "--split",
            "s0-train", "--out", str(tmp_path / "int"), "--shard-size", "5", "--workers", "2", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # SIGINT as a terminal leaves it: a suite started in the background ('&') runs with it ignored,
+    # and an ignored SIGINT is inherited through exec
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while time.time() < deadline and len(list((tmp_path / "int").glob("*_stats.json"))) < 2:
         time.sleep(0.05)
