@@ -16,7 +16,33 @@ REQUIRED_KEYS = ("pretty_name", "license", "size_categories", "task_categories",
 
 
 def cards_dir() -> Path:
-    return Path(__file__).resolve().parents[1] / "data_cards"
+    """The card templates: packaged with hodata (``hodata/data_cards``, the project's top-level
+    ``data_cards/`` in a source checkout)."""
+    here = Path(__file__).resolve().parent / "data_cards"
+    return here if here.is_dir() else Path(__file__).resolve().parents[1] / "data_cards"
+
+
+def hf_split_name(preset: str) -> str:
+    """The Hugging Face split an output of ``preset`` is: its role (train / validation / test),
+    since split names may not contain '-'; any other preset name with '-' turned into '_'."""
+    name = preset.lower()
+    for suffix, split in (("train", "train"), ("val", "validation"), ("test", "test"), ("evaluation", "test")):
+        if name == suffix or name.endswith(("-" + suffix, "_" + suffix)):
+            return split
+    return re.sub(r"\W", "_", name)
+
+
+def hf_configs(preset: str) -> str:
+    """Front-matter lines that make ``datasets.load_dataset(OUT_DIR)`` read the shards (and only
+    them: without it the stats files are taken for the data)."""
+    return ("configs:\n- config_name: default\n  data_files:\n"
+            f"  - split: {hf_split_name(preset)}\n    path: \"*.tar\"\n")
+
+
+def _with_configs(text: str, preset: str) -> str:
+    m = re.match(r"^---\n(.*?)\n---\n", text, re.S)
+    front = re.sub(r"(?ms)^configs:\n(?:[ -].*\n?)*", "", m.group(1) + "\n").rstrip("\n")
+    return f"---\n{front}\n{hf_configs(preset)}---\n" + text[m.end():]
 
 
 def parse_card(text: str) -> tuple[dict, str]:
@@ -79,7 +105,7 @@ def fill_card(out_dir, template=None, dest=None) -> Path:
     if BEGIN not in text or END not in text:
         raise UsageError(f"{template}: has no {BEGIN} ... {END} block")
     i, j = text.index(BEGIN), text.index(END) + len(END)
-    filled = text[:i] + counts_block(stats) + text[j:]
+    filled = _with_configs(text[:i] + counts_block(stats) + text[j:], stats["preset"] or "train")
     from hodata.output import CARD, CROISSANT
 
     dest = Path(dest) if dest else Path(out_dir) / CARD
@@ -88,3 +114,11 @@ def fill_card(out_dir, template=None, dest=None) -> Path:
 
     croissant.write(out_dir, dest.with_name(CROISSANT))
     return dest
+
+
+def is_hodata_card(path: Path) -> bool:
+    """Whether ``path`` is a card hodata wrote (it may replace it), not a user's own README."""
+    try:
+        return BEGIN in path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return False

@@ -95,7 +95,7 @@ def test_index_scalars(s0_val, dex_tree):
         cam = dex_tree / row["subject"] / row["sequence"] / row["serial"]
         lab = np.load(cam / f"labels_{row['frame']:06d}.npz")
         if not row["has_hand3d"]:
-            assert np.isnan(row["wrist_z"])
+            assert row["wrist_z"] is None and row["hand_obj_dist_mm"] is None  # missing is null, not NaN
             continue
         j3 = lab["joint_3d"][0].astype(np.float64)
         assert row["wrist_z"] == pytest.approx(j3[0, 2], abs=1e-6)
@@ -106,7 +106,7 @@ def test_index_scalars(s0_val, dex_tree):
         seqmeta = yaml.safe_load((cam.parent / "meta.yml").read_text())
         py = lab["pose_y"][seqmeta["ycb_grasp_ind"]].astype(np.float64)
         if not np.any(py != 0):
-            assert np.isnan(row["hand_obj_dist_mm"])
+            assert row["hand_obj_dist_mm"] is None
             continue
         v = read_obj_vertices(dex_tree / "models" / row["object_id"] / "textured_simple.obj")
         posed = v @ py[:, :3].T + py[:, 3]

@@ -93,7 +93,7 @@ def test_train_samples_are_in_opencv_and_standard_order(ho3d, train_out):
         rest = np.asarray(raw["objCorners3DRest"], np.float64)
         np.testing.assert_allclose(rest @ T[:3, :3].T + T[:3, 3], corners, atol=2e-6)
         meta = json.loads(f["meta.json"])
-        assert meta["ids"] == {"sequence": line.split("/")[0], "frame": line.split("/")[1]}
+        assert meta["ids"] == {"sequence": line.split("/")[0], "frame": int(line.split("/")[1])}
         assert meta["side"] == "right" and meta["object_id"] == truth["object"]
         assert meta["mano_convention"] == "ho3d_aa48"
         assert all(meta["flags"][k] for k in ("has_hand3d", "has_hand2d", "has_mano", "has_obj_pose"))
@@ -117,7 +117,7 @@ def test_mano_parameters_are_stored_as_given_with_the_frame_change(ho3d, train_o
 
 def test_evaluation_keeps_list_order_root_and_box(ho3d, eval_out):
     index = pq.read_table(eval_out / "index.parquet").to_pylist()
-    assert [(r["sequence"], r["frame"]) for r in index] == [tuple(line.split("/")) for line in ho3d.evaluation]
+    assert [(r["sequence"], r["frame"]) for r in index] == [(s, int(f)) for s, f in (line.split("/") for line in ho3d.evaluation)]
     assert ho3d.evaluation != sorted(ho3d.evaluation)  # the fixture really tests order
     samples = _samples(eval_out)
     assert [k for k, _ in samples] == [r["key"] for r in index]
@@ -184,7 +184,7 @@ def test_malicious_pickle_is_refused_and_reported(ho3d, tmp_path):
     assert not marker.exists()
     assert "1 rejected" in p.stdout
     rej = [json.loads(line) for line in (out / "rejects.jsonl").read_text().splitlines()]
-    assert len(rej) == 1 and rej[0]["sequence"] == seq and rej[0]["frame"] == fid
+    assert len(rej) == 1 and rej[0]["sequence"] == seq and rej[0]["frame"] == int(fid)
     assert "refused" in rej[0]["reason"] and "system" in rej[0]["reason"] and f"{fid}.pkl" in rej[0]["reason"]
 
 
@@ -247,7 +247,7 @@ def test_bad_samples_are_rejected(ho3d, tmp_path):
     out = tmp_path / "out"
     p = _convert(root, "train", out)
     assert f"{len(expected)} rejected" in p.stdout
-    rej = {f"{r['sequence']}/{r['frame']}": r["reason"]
+    rej = {f"{r['sequence']}/{r['frame']:04d}": r["reason"]
            for r in map(json.loads, (out / "rejects.jsonl").read_text().splitlines())}
     assert set(rej) == set(expected)
     for line, words in expected.items():

@@ -15,13 +15,31 @@ from hodata import __version__, schema
 from hodata.conversion.options import ConvertOptions, image_options
 from hodata.conversion.plan import Plan, json_bytes, write_parquet
 from hodata.files import atomic_write_bytes, sha256_file, temp_path
-from hodata.output import INDEX, MANIFEST, OBJECTS, OBJECTS_INFO, REJECTS, SHARDINDEX, shard_name, stats_name
+from hodata.output import CARD, INDEX, MANIFEST, OBJECTS, OBJECTS_INFO, REJECTS, SHARDINDEX, shard_name, stats_name
 from hodata.sources.base import Preset, Source
 
 
 def _arrow_table(rows: list[dict], columns: dict[str, str]) -> pa.Table:
-    arrays = {c: pa.array([r.get(c) for r in rows], type=pa.type_for_alias(t)) for c, t in columns.items()}
+    # from_pandas: a NaN (a value the sample lacks) becomes a null, which SQL engines and
+    # dataframe libraries count and average as missing.
+    arrays = {c: pa.array([r.get(c) for r in rows], type=pa.type_for_alias(t), from_pandas=True)
+              for c, t in columns.items()}
     return pa.table(arrays)
+
+
+def index_columns(source: Source) -> dict[str, str]:
+    """index.parquet's columns and their Arrow types, in order."""
+    return {"key": "string", "dataset": "string", "plan_index": "int64", "source_index": "int64",
+            "object_id": "string", **source.id_columns, "shard": "string", **source.index_columns,
+            **schema.SUMMARY_COLUMNS}
+
+
+def index_metadata(source: Source, preset: Preset, opts: ConvertOptions) -> dict[bytes, bytes]:
+    """Key-value metadata of index.parquet: what the rows are, for a reader holding only the file."""
+    info = {"tool": "hodata", "tool_version": __version__, "schema_version": schema.SCHEMA_VERSION,
+            "dataset": source.name, "preset": preset.name, "name": opts.name,
+            "units": "metres (wrist_*), millimetres (hand_obj_dist_mm), pixels (hand_bbox_*); null = missing"}
+    return {b"hodata": json.dumps(info, sort_keys=True).encode()}
 
 
 def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, plan: Plan, n_shards: int,
@@ -36,19 +54,22 @@ def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, pl
         n_rejected = len(plan.rejects)
         if dry_run:
             shard_col = pa.array([shard_name(opts.name, i // opts.shard_size) for i in range(table.num_rows)])
-            write_parquet(table.append_column("shard", shard_col), out / INDEX)
+            planned = table.append_column("shard", shard_col).add_column(
+                1, "dataset", pa.array([source.name] * table.num_rows, pa.string()))
+            write_parquet(planned.replace_schema_metadata(index_metadata(source, preset, opts)), out / INDEX)
         else:
-            cols = {"key": "string", "plan_index": "int64", "source_index": "int64", "object_id": "string",
-                    **source.id_columns, "shard": "string", **source.index_columns, **schema.SUMMARY_COLUMNS}
-            arrow_schema = pa.schema([(c, pa.type_for_alias(t)) for c, t in cols.items()])
+            cols = index_columns(source)
+            arrow_schema = pa.schema([(c, pa.type_for_alias(t)) for c, t in cols.items()],
+                                     metadata=index_metadata(source, preset, opts))
             index_tmp = temp_path(out / INDEX)
             with pq.ParquetWriter(index_tmp, arrow_schema, compression="zstd") as pw:
                 for i in range(n_shards):
                     st = json.loads((out / stats_name(opts.name, i)).read_text())
                     for r in st["rows"]:
                         r["shard"] = st["shard"]
+                        r["dataset"] = source.name
                     if st["rows"]:
-                        pw.write_table(_arrow_table(st["rows"], cols))
+                        pw.write_table(_arrow_table(st["rows"], cols).replace_schema_metadata(arrow_schema.metadata))
                     for r in st["rejects"]:
                         rej.write(schema.dumps_json(r) + b"\n")
                     n_rejected += len(st["rejects"])
@@ -89,6 +110,18 @@ def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, pl
         **source.manifest_extra(preset),
     }
     atomic_write_bytes(out / MANIFEST, json_bytes(manifest))
+    if not dry_run:
+        _write_card(out)
+
+
+def _write_card(out: Path) -> None:
+    """The data card (README.md, with the Hugging Face ``configs`` that point at the shards) and
+    croissant.json — unless ``out`` holds a README of the user's own."""
+    from hodata import cards
+
+    if (out / CARD).exists() and not cards.is_hodata_card(out / CARD):
+        return
+    cards.fill_card(out)
 
 
 def summary(out: Path, source: Source, preset: Preset, plan: Plan, n_shards: int, t0: float, dry_run: bool) -> dict:

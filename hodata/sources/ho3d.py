@@ -100,7 +100,8 @@ class HO3D(Source):
     description = "HO-3D v2: 68 sequences of one right hand with 10 YCB objects, 640x480 PNG, MANO and object poses"
     licence = ("HO-3D terms of use: academic, non-commercial research only; redistributing the dataset or shards "
                "derived from it, in whole or in part, is not allowed without permission. Cite HOnnotate (CVPR 2020).")
-    id_columns = {"sequence": "string", "frame": "string"}
+    # frame: the 4-digit file id as a number (the key keeps the zero-padded name)
+    id_columns = {"sequence": "string", "frame": "int64"}
     PRESETS = PRESETS
     Options = HO3DOptions
     mano_capable = True
@@ -169,7 +170,7 @@ class HO3D(Source):
             cols["key"].append(f"ho3d_{folder}_{seq}_{frame}")
             cols["object_id"].append(self._object_of(folder, seq))
             cols["sequence"].append(seq)
-            cols["frame"].append(frame)
+            cols["frame"].append(int(frame))
             cols["_folder"].append(folder)
         return Candidates(cols, private=("_folder",))
 
@@ -178,7 +179,7 @@ class HO3D(Source):
 
     # --- reading --------------------------------------------------------------
     def load_meta(self, row) -> tuple[dict, Path]:
-        path = self.root / row["_folder"] / row["sequence"] / "meta" / f"{row['frame']}.pkl"
+        path = self.root / row["_folder"] / row["sequence"] / "meta" / f"{row['frame']:04d}.pkl"
         return load_pickle_dict(path), path
 
     def read(self, row, extras=()) -> schema.Sample:
@@ -223,7 +224,7 @@ class HO3D(Source):
             verts = self.mano_vertices(arrays, "ho3d_aa48", "right")
             if verts is not None:
                 arrays["hand_verts"] = verts
-        img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']}.png"
+        img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']:04d}.png"
         image = read_image(img_path)
         return self.make_sample(row, img_path, IMAGE_SIZE, f"expected {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HO-3D v2)",
                                 image=image, side="right", object_id=obj_name, arrays=arrays,
