@@ -104,7 +104,7 @@ def test_ho3d_meta_with_a_forged_array_is_rejected(ho3d_tree, tmp_path, workers)
     out = tmp_path / "out"
     p = _convert("--dataset", "ho3d", "--root", root, "--split", "train", "--out", out, workers=workers)
     assert p.returncode == 0, p.stderr[-2000:]
-    rej = {(r["sequence"], r["frame"]): r["reason"] for r in map(json.loads, (out / "rejects.jsonl").read_text().splitlines())}
+    rej = {(r["sequence"], f"{r['frame']:04d}"): r["reason"] for r in map(json.loads, (out / "rejects.jsonl").read_text().splitlines())}
     assert "not plain data" in rej[(seq, fid)] and f"{fid}.pkl" in rej[(seq, fid)]
     assert "shared references" in rej[(seq2, fid2)]  # refused in bounded time and memory
     assert json.loads((out / "manifest.json").read_text())["counts"]["written"] == len(ho3d_tree.train) - 2

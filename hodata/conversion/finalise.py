@@ -28,14 +28,14 @@ def _arrow_table(rows: list[dict], columns: dict[str, str]) -> pa.Table:
 
 
 def index_columns(source: Source) -> dict[str, str]:
-    """index.parquet's columns and their Arrow types, in order."""
+    """The columns of the index and their Arrow types, in order."""
     return {"key": "string", "dataset": "string", "plan_index": "int64", "source_index": "int64",
             "object_id": "string", **source.id_columns, "shard": "string", **source.index_columns,
             **schema.SUMMARY_COLUMNS}
 
 
 def index_metadata(source: Source, preset: Preset, opts: ConvertOptions) -> dict[bytes, bytes]:
-    """Key-value metadata of index.parquet: what the rows are, for a reader holding only the file."""
+    """Key-value metadata of the index: what the rows are, for a reader holding only the file."""
     info = {"tool": "hodata", "tool_version": __version__, "schema_version": schema.SCHEMA_VERSION,
             "dataset": source.name, "preset": preset.name, "name": opts.name,
             "units": "metres (wrist_*), millimetres (hand_obj_dist_mm), pixels (hand_bbox_*); null = missing"}
