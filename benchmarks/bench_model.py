@@ -31,9 +31,9 @@ torch.set_num_threads(threads)
 from hodata import mano
 from hodata.synthetic import mano_synth
 from hodata.stream import to_device
-from model.config import ModelConfig
-from model.losses import total_loss
-from model.network import CollaborativeNet
+from hodata.model.config import ModelConfig
+from hodata.model.losses import total_loss
+from hodata.model.network import CollaborativeNet
 d = tempfile.mkdtemp()
 mano_synth.write_synthetic_mano(d)
 M = mano.load_mano(d + "/MANO_RIGHT.pkl", use_cache=False)

@@ -9,7 +9,14 @@ from pathlib import Path
 
 from hodata.errors import UsageError
 
-RECIPE = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
+def _recipe() -> Path:
+    """pipelines/demo.yaml: packaged as hodata/recipes in a wheel, at the top of a checkout."""
+    here = Path(__file__).resolve().parent
+    packaged = here / "recipes" / "demo.yaml"
+    return packaged if packaged.is_file() else here.parent / "pipelines" / "demo.yaml"
+
+
+RECIPE = _recipe()
 
 
 def run_demo(out: Path, workers: int = 2) -> int:
@@ -17,7 +24,7 @@ def run_demo(out: Path, workers: int = 2) -> int:
     from hodata.output import read_manifest
 
     if not RECIPE.is_file():
-        raise UsageError(f"{RECIPE}: the demo recipe is not there (run the demo from a checkout of the repository)")
+        raise UsageError(f"{RECIPE}: the demo recipe is not there (a broken installation: reinstall hodata)")
     out = Path(out)
     rc = pipeline.run(RECIPE, {"OUT": str(out), "WORKERS": str(workers)})
     if rc != 0:

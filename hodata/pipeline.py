@@ -10,7 +10,7 @@ A recipe is data::
         hodata: [convert, --dataset, dexycb, --root, "${DEXYCB}", --split, minus-train, --out, "${OUT}/dexycb-minus-train"]
         done_when: ["${OUT}/dexycb-minus-train/manifest.json"]
       - name: pretrain on ObMan
-        python: [-m, model.train, --config, pipelines/train_obman.yaml, --set, "out=${OUT}/runs/obman"]
+        python: [-m, hodata.model.train, --config, pipelines/train_obman.yaml, --set, "out=${OUT}/runs/obman"]
         done_when: ["${OUT}/runs/obman/final.pt"]
 
 A stage runs ``hodata ARGS`` or ``python ARGS`` in a subprocess; it is skipped when every path of

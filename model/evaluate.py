@@ -24,11 +24,11 @@ import torch
 
 from hodata import protocols
 from hodata.output import Output
-from model.checkpoint import load_checkpoint
-from model.config import ModelConfig
-from model.network import CollaborativeNet
-from model.scoring import plot_pck, predict, score
-from model.train import default_device, make_loader, mano_model
+from .checkpoint import load_checkpoint
+from .config import ModelConfig
+from .network import CollaborativeNet
+from .scoring import plot_pck, predict, score
+from .train import default_device, make_loader, mano_model
 
 
 def evaluate_network(net, cfg: dict, data_dir, out_dir, contact: bool = False, device=None) -> dict:

@@ -7,10 +7,10 @@ from torch import nn
 
 from hodata.mano import ManoModel
 from hodata.mano_torch import ManoLayer
-from model.agcn import AttentionGuidedGraphConv, MeshGCN, SpiralConv
-from model.config import ModelConfig
-from model.icosphere import icosphere
-from model.resnet import ResNet18
+from .agcn import AttentionGuidedGraphConv, MeshGCN, SpiralConv
+from .config import ModelConfig
+from .icosphere import icosphere
+from .resnet import ResNet18
 
 
 class HandEstimator(nn.Module):

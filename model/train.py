@@ -36,10 +36,10 @@ from pathlib import Path
 import torch
 import yaml
 
-from model.checkpoint import load_checkpoint, save_checkpoint
-from model.config import ModelConfig
-from model.losses import total_loss
-from model.network import CollaborativeNet
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import ModelConfig
+from .losses import total_loss
+from .network import CollaborativeNet
 
 TOP_KEYS = {"name", "out", "seed", "device", "mano_dir", "train", "weights", "eval", "model", "loader", "stages",
             "init_from", "backbone_weights", "require_backbone_weights", "freeze_batchnorm", "grad_clip",
@@ -110,7 +110,7 @@ def build_model(cfg: dict) -> CollaborativeNet:
     net = CollaborativeNet(mano_model(cfg), mcfg)
     bw = cfg.get("backbone_weights")
     if bw:
-        from model.resnet import load_backbone_weights
+        from .resnet import load_backbone_weights
 
         if not Path(bw).is_file():
             raise ConfigError(f"backbone_weights {bw}: not found (torchvision's ImageNet resnet18-f37072fd.pth)")
@@ -182,7 +182,7 @@ def set_train_mode(net, freeze_encoders: bool, freeze_batchnorm: bool) -> None:
 def evaluate(net, loader, device, max_batches: int | None = None, contact: bool = False, autocast_dtype=None) -> dict:
     """Scores of ``model.scoring`` over an evaluation loader (every rank predicts its block; the
     scores cover every sample once)."""
-    from model.scoring import predict, score
+    from .scoring import predict, score
 
     return score(predict(net, loader, device, max_batches, contact=contact, autocast_dtype=autocast_dtype))
 

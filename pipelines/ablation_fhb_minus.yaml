@@ -19,16 +19,16 @@ stages:
     hodata: [convert, --dataset, fhb, --root, "${FHB}", --split, minus-test, --out, "${OUT}/fhb-minus-test", --max-side, "480", --workers, "${WORKERS}"]
     done_when: ["${OUT}/fhb-minus-test/manifest.json"]
   - name: pretrain on obman (variant)
-    python: [-m, model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}",
+    python: [-m, hodata.model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}",
              --set, "out=${OUT}/ablation/${VARIANT}/obman-pretrain", --set, "train=[${OUT}/obman-train]", --set, "eval=[]",
              --set, "model=${MODEL}"]
     done_when: ["${OUT}/ablation/${VARIANT}/obman-pretrain/final.pt"]
   - name: fine-tune on fhb minus (variant)
-    python: [-m, model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/ablation/${VARIANT}/fhb-minus",
+    python: [-m, hodata.model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/ablation/${VARIANT}/fhb-minus",
              --set, "init_from=${OUT}/ablation/${VARIANT}/obman-pretrain/final.pt", --set, "train=[${OUT}/fhb-minus-train]",
              --set, "eval=[]", --set, "model=${MODEL}"]
     done_when: ["${OUT}/ablation/${VARIANT}/fhb-minus/final.pt"]
   - name: evaluate (variant)
-    python: [-m, model.evaluate, --checkpoint, "${OUT}/ablation/${VARIANT}/fhb-minus/final.pt", --data, "${OUT}/fhb-minus-test",
+    python: [-m, hodata.model.evaluate, --checkpoint, "${OUT}/ablation/${VARIANT}/fhb-minus/final.pt", --data, "${OUT}/fhb-minus-test",
              --out, "${OUT}/ablation/${VARIANT}/eval"]
     done_when: ["${OUT}/ablation/${VARIANT}/eval/scores.json"]

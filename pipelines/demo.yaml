@@ -32,15 +32,15 @@ stages:
     hodata: [inspect, "${OUT}/s0-train", --grid, "6", --out, "${OUT}/inspect.png"]
     done_when: ["${OUT}/inspect.png"]
   - name: pretrain on obman
-    python: [-m, model.train, --config, "${HERE}/demo_train.yaml", --no-progress, --set, "out=${OUT}/runs/obman",
+    python: [-m, hodata.model.train, --config, "${HERE}/demo_train.yaml", --no-progress, --set, "out=${OUT}/runs/obman",
              --set, "train=[${OUT}/obman-train]", --set, "eval=[${OUT}/obman-train]"]
     done_when: ["${OUT}/runs/obman/final.pt"]
   - name: fine-tune on dexycb minus
-    python: [-m, model.train, --config, "${HERE}/demo_train.yaml", --no-progress, --set, "out=${OUT}/runs/dexycb-minus",
+    python: [-m, hodata.model.train, --config, "${HERE}/demo_train.yaml", --no-progress, --set, "out=${OUT}/runs/dexycb-minus",
              --set, "init_from=${OUT}/runs/obman/final.pt", --set, "train=[${OUT}/minus-train]",
              --set, "eval=[${OUT}/minus-val]", --set, "model={node_features: 8, object_classes: 20}"]
     done_when: ["${OUT}/runs/dexycb-minus/final.pt"]
   - name: evaluate
-    python: [-m, model.evaluate, --checkpoint, "${OUT}/runs/dexycb-minus/final.pt", --data, "${OUT}/minus-val",
+    python: [-m, hodata.model.evaluate, --checkpoint, "${OUT}/runs/dexycb-minus/final.pt", --data, "${OUT}/minus-val",
              --out, "${OUT}/eval", --workers, "1"]
     done_when: ["${OUT}/eval/scores.json"]

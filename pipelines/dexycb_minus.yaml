@@ -22,19 +22,19 @@ stages:
     hodata: [stats, "${OUT}/obman-train", "${OUT}/dexycb-minus-train", "${OUT}/dexycb-minus-test", --out, "${OUT}/reports/dexycb-minus"]
     done_when: ["${OUT}/reports/dexycb-minus/stats.json"]
   - name: pretrain on obman
-    python: [-m, model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}", --set, "out=${OUT}/runs/obman-pretrain",
+    python: [-m, hodata.model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}", --set, "out=${OUT}/runs/obman-pretrain",
              --set, "train=[${OUT}/obman-train]", --set, "eval=[${OUT}/obman-test]"]
     done_when: ["${OUT}/runs/obman-pretrain/final.pt"]
   - name: evaluate the pretrained model on obman test (the paper's ObMan column, with contact)
-    python: [-m, model.evaluate, --checkpoint, "${OUT}/runs/obman-pretrain/final.pt", --data, "${OUT}/obman-test",
+    python: [-m, hodata.model.evaluate, --checkpoint, "${OUT}/runs/obman-pretrain/final.pt", --data, "${OUT}/obman-test",
              --out, "${OUT}/eval/obman-test", --contact]
     done_when: ["${OUT}/eval/obman-test/scores.json"]
   - name: fine-tune on dexycb minus
-    python: [-m, model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/runs/dexycb-minus",
+    python: [-m, hodata.model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/runs/dexycb-minus",
              --set, "init_from=${OUT}/runs/obman-pretrain/final.pt", --set, "train=[${OUT}/dexycb-minus-train]",
              --set, "eval=[${OUT}/dexycb-minus-test]", --set, "model={object_classes: 20}"]
     done_when: ["${OUT}/runs/dexycb-minus/final.pt"]
   - name: evaluate
-    python: [-m, model.evaluate, --checkpoint, "${OUT}/runs/dexycb-minus/final.pt", --data, "${OUT}/dexycb-minus-test",
+    python: [-m, hodata.model.evaluate, --checkpoint, "${OUT}/runs/dexycb-minus/final.pt", --data, "${OUT}/dexycb-minus-test",
              --out, "${OUT}/eval/dexycb-minus", --contact]
     done_when: ["${OUT}/eval/dexycb-minus/scores.json"]

@@ -13,15 +13,15 @@ stages:
     hodata: [convert, --dataset, dexycb, --root, "${DEXYCB}", --split, "${SETUP}-test", --out, "${OUT}/dexycb-${SETUP}-test", --workers, "${WORKERS}"]
     done_when: ["${OUT}/dexycb-${SETUP}-test/manifest.json"]
   - name: pretrain on obman
-    python: [-m, model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}", --set, "out=${OUT}/runs/obman-pretrain", --set, "train=[${OUT}/obman-train]", --set, "eval=[]"]
+    python: [-m, hodata.model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}", --set, "out=${OUT}/runs/obman-pretrain", --set, "train=[${OUT}/obman-train]", --set, "eval=[]"]
     done_when: ["${OUT}/runs/obman-pretrain/final.pt"]
   - name: fine-tune on dexycb
-    python: [-m, model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/runs/dexycb-${SETUP}",
+    python: [-m, hodata.model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/runs/dexycb-${SETUP}",
              --set, "init_from=${OUT}/runs/obman-pretrain/final.pt", --set, "train=[${OUT}/dexycb-${SETUP}-train]",
              --set, "eval=[]", --set, "model={object_classes: 20}"]
     done_when: ["${OUT}/runs/dexycb-${SETUP}/final.pt"]
   - name: predict the test split
-    python: [-m, model.evaluate, --checkpoint, "${OUT}/runs/dexycb-${SETUP}/final.pt", --data, "${OUT}/dexycb-${SETUP}-test", --out, "${OUT}/eval/dexycb-${SETUP}"]
+    python: [-m, hodata.model.evaluate, --checkpoint, "${OUT}/runs/dexycb-${SETUP}/final.pt", --data, "${OUT}/dexycb-${SETUP}-test", --out, "${OUT}/eval/dexycb-${SETUP}"]
     done_when: ["${OUT}/eval/dexycb-${SETUP}/dexycb_results.txt"]
   - name: toolkit hand-pose scores
     hodata: [eval, dexycb, --results, "${OUT}/eval/dexycb-${SETUP}/dexycb_results.txt", --split-dir, "${OUT}/dexycb-${SETUP}-test", --out, "${OUT}/eval/dexycb-${SETUP}"]

@@ -12,13 +12,13 @@ stages:
     hodata: [convert, --dataset, fhb, --root, "${FHB}", --split, minus-test, --out, "${OUT}/fhb-minus-test", --max-side, "480", --workers, "${WORKERS}"]
     done_when: ["${OUT}/fhb-minus-test/manifest.json"]
   - name: pretrain on obman
-    python: [-m, model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}", --set, "out=${OUT}/runs/obman-pretrain", --set, "train=[${OUT}/obman-train]", --set, "eval=[]"]
+    python: [-m, hodata.model.train, --config, "${HERE}/train_obman.yaml", --set, "backbone_weights=${RESNET18}", --set, "out=${OUT}/runs/obman-pretrain", --set, "train=[${OUT}/obman-train]", --set, "eval=[]"]
     done_when: ["${OUT}/runs/obman-pretrain/final.pt"]
   - name: fine-tune on fhb minus
-    python: [-m, model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/runs/fhb-minus",
+    python: [-m, hodata.model.train, --config, "${HERE}/train_finetune.yaml", --set, "out=${OUT}/runs/fhb-minus",
              --set, "init_from=${OUT}/runs/obman-pretrain/final.pt", --set, "train=[${OUT}/fhb-minus-train]",
              --set, "eval=[${OUT}/fhb-minus-test]", --set, "model={object_classes: 3}"]
     done_when: ["${OUT}/runs/fhb-minus/final.pt"]
   - name: evaluate
-    python: [-m, model.evaluate, --checkpoint, "${OUT}/runs/fhb-minus/final.pt", --data, "${OUT}/fhb-minus-test", --out, "${OUT}/eval/fhb-minus", --contact]
+    python: [-m, hodata.model.evaluate, --checkpoint, "${OUT}/runs/fhb-minus/final.pt", --data, "${OUT}/fhb-minus-test", --out, "${OUT}/eval/fhb-minus", --contact]
     done_when: ["${OUT}/eval/fhb-minus/scores.json"]

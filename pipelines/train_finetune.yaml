@@ -1,4 +1,4 @@
-# Fine-tuning from the ObMan checkpoint (model.train config); recipes set init_from/train/eval/out
+# Fine-tuning from the ObMan checkpoint (hodata.model.train config); recipes set init_from/train/eval/out
 # and object_classes (20 DexYCB objects, 10 HO-3D, 4 FHB, 3 FHB⁻).
 name: finetune
 out: runs/finetune

@@ -1,4 +1,4 @@
-# ObMan pretraining (model.train config). The pipeline recipes set out/train/eval with --set.
+# ObMan pretraining (hodata.model.train config). The pipeline recipes set out/train/eval with --set.
 name: obman-pretrain
 out: runs/obman-pretrain
 seed: 0

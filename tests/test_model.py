@@ -11,12 +11,12 @@ import yaml
 torch = pytest.importorskip("torch")
 
 from helpers import run_hodata  # noqa: E402
-from model.agcn import AttentionGuidedGraphConv  # noqa: E402
-from model.config import ModelConfig  # noqa: E402
-from model.icosphere import icosphere  # noqa: E402
-from model.losses import associative_loss, total_loss  # noqa: E402
-from model.network import CollaborativeNet  # noqa: E402
-from model.resnet import ResNet18, load_backbone_weights  # noqa: E402
+from hodata.model.agcn import AttentionGuidedGraphConv  # noqa: E402
+from hodata.model.config import ModelConfig  # noqa: E402
+from hodata.model.icosphere import icosphere  # noqa: E402
+from hodata.model.losses import associative_loss, total_loss  # noqa: E402
+from hodata.model.network import CollaborativeNet  # noqa: E402
+from hodata.model.resnet import ResNet18, load_backbone_weights  # noqa: E402
 
 
 def test_resnet18_has_torchvisions_names_and_sizes(tmp_path):
@@ -108,7 +108,7 @@ def test_forward_shapes_and_overfitting(mano_right, minus_val):
 
 
 def test_checkpoint_resumes_to_the_identical_next_loss(minus_val, tmp_path):
-    from model.train import train
+    from hodata.model.train import train
 
     def cfg(out, max_steps):
         return {"name": "t", "out": str(out), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
@@ -151,7 +151,7 @@ def _ddp_train(rank, world, port, cfg):
     import warnings
 
     warnings.simplefilter("ignore")
-    from model.train import train
+    from hodata.model.train import train
 
     res = train(cfg, progress=False)
     (__import__("pathlib").Path(cfg["out"]) / f"rank{rank}.json").write_text(
@@ -176,7 +176,7 @@ def test_trainer_under_ddp_with_a_frozen_stage(minus_val, tmp_path):
 
 
 def test_scores_by_hand():
-    from model.scoring import score
+    from hodata.model.scoring import score
 
     gt = np.zeros((3, 21, 3))
     pred = gt.copy()

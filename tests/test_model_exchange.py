@@ -17,9 +17,9 @@ torch = pytest.importorskip("torch")
 
 from helpers import run_hodata  # noqa: E402
 from hodata.stream import LoaderConfig, make_loader, to_device  # noqa: E402
-from model.config import ModelConfig  # noqa: E402
-from model.losses import association_matrix, associative_loss, hand_losses, object_loss, total_loss  # noqa: E402
-from model.network import CollaborativeNet  # noqa: E402
+from hodata.model.config import ModelConfig  # noqa: E402
+from hodata.model.losses import association_matrix, associative_loss, hand_losses, object_loss, total_loss  # noqa: E402
+from hodata.model.network import CollaborativeNet  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -116,8 +116,8 @@ def test_ablation_layers_run_and_learn(mano_right, fixed_batch, exchange):
 
 
 def test_spiral_sequences_are_local_rings():
-    from model.agcn import spiral_sequences
-    from model.icosphere import icosphere
+    from hodata.model.agcn import spiral_sequences
+    from hodata.model.icosphere import icosphere
 
     v, f = icosphere(1)  # 42 vertices: 12 of valence 5, 30 of valence 6
     seq = spiral_sequences(f, len(v), 7)
@@ -135,7 +135,7 @@ def test_spiral_sequences_are_local_rings():
 
 
 def test_frozen_stage_keeps_encoder_batchnorm_statistics(minus_val, tmp_path):
-    from model.train import train
+    from hodata.model.train import train
 
     cfg = {"name": "f", "out": str(tmp_path / "run"), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
            "model": {"node_features": 4, "object_classes": 20}, "log_every": 1,
@@ -180,9 +180,9 @@ class GroundTruthOracle(torch.nn.Module):
 
 
 def test_an_oracle_scores_zero_in_the_dexycb_evaluator_with_both_hands(dex_tree, mano_right, tmp_path):
-    from model.evaluate import evaluate_network
-    from model.icosphere import icosphere
-    from model.train import make_loader as train_loader
+    from hodata.model.evaluate import evaluate_network
+    from hodata.model.icosphere import icosphere
+    from hodata.model.train import make_loader as train_loader
 
     out = tmp_path / "s0val"
     run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", out,
@@ -212,7 +212,7 @@ def test_an_oracle_scores_zero_in_the_dexycb_evaluator_with_both_hands(dex_tree,
 def _ddp_eval(rank, world, port, out_dir, result_dir):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
-    from model.scoring import predict
+    from hodata.model.scoring import predict
 
     loader = make_loader(LoaderConfig(dirs=[out_dir], mode="eval", batch_size=3, num_workers=0, crop_size=32))
 
@@ -252,11 +252,11 @@ def test_a_crafted_checkpoint_runs_nothing(tmp_path):
             f"    def __reduce__(self): return (os.system, ('touch {marker}',))\n"
             f"torch.save({{'model': E()}}, {str(evil)!r})\n")
     subprocess.run([sys.executable, "-c", code], check=True)
-    from model.checkpoint import CheckpointError, load_checkpoint
+    from hodata.model.checkpoint import CheckpointError, load_checkpoint
 
     with pytest.raises(CheckpointError, match="refused"):
         load_checkpoint(evil)
-    p = subprocess.run([sys.executable, "-m", "model.evaluate", "--checkpoint", evil, "--data", tmp_path,
+    p = subprocess.run([sys.executable, "-m", "hodata.model.evaluate", "--checkpoint", evil, "--data", tmp_path,
                         "--out", tmp_path / "o"], capture_output=True, text=True)
     assert p.returncode != 0 and "refused" in p.stderr and "Traceback" not in p.stderr
     assert not marker.exists()
@@ -267,7 +267,7 @@ def test_unknown_training_config_keys_are_refused(tmp_path):
     for text, word in (("loader: {crop_scal: 2.0}\n", "crop_scale"), ("lerning_rate: 1\n", None),
                        ("model: {iteration: 2}\n", "iterations"), ("stages: [{epochs: 1, lr: 1.0, freeze: true}]\n", "freeze_encoders")):
         cfg.write_text("name: t\nout: " + str(tmp_path / "o") + "\n" + text)
-        p = subprocess.run([sys.executable, "-m", "model.train", "--config", cfg], capture_output=True, text=True)
+        p = subprocess.run([sys.executable, "-m", "hodata.model.train", "--config", cfg], capture_output=True, text=True)
         assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
         assert "unknown key" in p.stderr and (word is None or word in p.stderr), p.stderr
 
@@ -275,5 +275,5 @@ def test_unknown_training_config_keys_are_refused(tmp_path):
 def test_real_data_config_needs_imagenet_weights(tmp_path):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"name: t\nout: {tmp_path / 'o'}\nmano_dir: synthetic\ntrain: []\nrequire_backbone_weights: true\n")
-    p = subprocess.run([sys.executable, "-m", "model.train", "--config", cfg], capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-m", "hodata.model.train", "--config", cfg], capture_output=True, text=True)
     assert p.returncode == 2 and "resnet18-f37072fd" in p.stderr and "Traceback" not in p.stderr, p.stderr

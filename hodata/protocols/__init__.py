@@ -1,5 +1,5 @@
 """Benchmark protocols, one module each: reading results, reading the ground truth from an
-output, scoring, writing submission files. ``hodata eval <name>`` and ``model.evaluate`` use the
+output, scoring, writing submission files. ``hodata eval <name>`` and ``hodata.model.evaluate`` use the
 registry instead of knowing dataset names.
 
 A protocol module has ``NAME``, ``applies_to(manifest)`` (whether predictions on this output

@@ -1,0 +1,64 @@
+"""The wheel users get from ``pip install``: what it contains, and that the commands needing its
+data files work from an installed copy (not from this checkout)."""
+
+import json
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from helpers import run_hodata
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory):
+    d = tmp_path_factory.mktemp("wheel")
+    p = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(d),
+                        str(REPO)], capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot build a wheel here: {p.stderr[-300:]}")
+    return next(d.glob("hodata-*.whl"))
+
+
+def test_wheel_holds_one_package_with_its_data_and_licence(wheel):
+    names = zipfile.ZipFile(wheel).namelist()
+    top = {n.split("/")[0] for n in names}
+    assert {t for t in top if not t.endswith(".dist-info")} == {"hodata"}  # no top-level `model`
+    for f in ("hodata/model/train.py", "hodata/model/network.py", "hodata/data_cards/dexycb.md",
+              "hodata/data_cards/schema.md", "hodata/recipes/demo.yaml", "hodata/recipes/demo_train.yaml",
+              "hodata/synthetic/dexycb_sequences.json", "hodata/py.typed"):
+        assert f in names, f
+    info = next(n for n in names if n.endswith(".dist-info/METADATA"))
+    meta = zipfile.ZipFile(wheel).read(info).decode()
+    assert "License-Expression: MIT" in meta
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
+
+
+def test_installed_copy_writes_cards_and_finds_the_demo_recipe(wheel, minus_val, tmp_path):
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True)
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    code = ("import hodata, hodata.cards, hodata.demo, hodata.model.train, json, sys;"
+            "print(json.dumps([hodata.__file__, str(hodata.cards.cards_dir()), str(hodata.demo.RECIPE),"
+            " hodata.demo.RECIPE.is_file(), hodata.model.train.__file__]))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    files = json.loads(p.stdout)
+    assert all(str(f).startswith(str(target)) for f in (files[0], files[1], files[2], files[4])), files
+    assert files[3] is True
+    out = tmp_path / "copy"
+    subprocess.run(["cp", "-r", str(minus_val), str(out)], check=True)
+    (out / "README.md").unlink()
+    p = subprocess.run([sys.executable, "-m", "hodata", "card", str(out)], cwd=tmp_path, env=env,
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    card = (out / "README.md").read_text()
+    assert "pretty_name: DexYCB" in card and "config_name: default" in card
+    # the checkout's own entry point agrees
+    assert run_hodata("card", out).returncode == 0
