@@ -65,9 +65,66 @@ def _parse_header(data: bytes):
 
 def read_npz(path, keys) -> dict[str, np.ndarray]:
     """Selected arrays of an ``.npz`` file (a regular file: a FIFO or device is refused, not read).
-    KeyError for a missing key."""
+    KeyError for a missing key.
+
+    The file is read once and its zip directory parsed here (stored or deflated members, CRC
+    checked): ``zipfile`` costs more than the decompression for these small label files."""
     from hodata.files import check_regular_file
 
     check_regular_file(path)
-    with zipfile.ZipFile(path) as z:
-        return {k: npy_load(z.read(k + ".npy")) for k in keys}
+    with open(path, "rb") as f:
+        data = f.read()
+    try:
+        members = _zip_members(data)
+    except ValueError:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:  # zip64 and other rare forms: the standard reader
+            return {k: npy_load(z.read(k + ".npy")) for k in keys}
+    return {k: npy_load(_zip_read(data, members, k + ".npy")) for k in keys}
+
+
+_EOCD = b"PK\x05\x06"
+_CENTRAL = b"PK\x01\x02"
+_LOCAL = b"PK\x03\x04"
+
+
+def _zip_members(data: bytes) -> dict[str, tuple[int, int, int, int, int]]:
+    """name -> (method, local header offset, compressed size, size, crc32) from the central
+    directory; ValueError for what this reader does not handle (zip64, encryption, damage)."""
+    import struct
+
+    end = data.rfind(_EOCD, max(0, len(data) - 65557))
+    if end < 0 or len(data) < end + 22:
+        raise ValueError("no end of central directory")
+    n, cd_size, cd_off = struct.unpack_from("<HII", data, end + 10)
+    if cd_off == 0xFFFFFFFF or n == 0xFFFF:
+        raise ValueError("zip64")
+    out, pos = {}, cd_off
+    for _ in range(n):
+        if data[pos:pos + 4] != _CENTRAL:
+            raise ValueError("bad central directory")
+        (flags, method, crc, csize, size, nlen, xlen, clen, off) = struct.unpack_from("<2xxxHH4xIIIHHH8xI", data, pos + 4)
+        if flags & 1 or method not in (0, 8) or 0xFFFFFFFF in (csize, size, off):
+            raise ValueError("encrypted, zip64 or an unsupported compression")
+        out[data[pos + 46:pos + 46 + nlen].decode("utf-8", "replace")] = (method, off, csize, size, crc)
+        pos += 46 + nlen + xlen + clen
+    return out
+
+
+def _zip_read(data: bytes, members: dict, name: str) -> bytes:
+    import struct
+    import zlib
+
+    if name not in members:
+        raise KeyError(name)
+    method, off, csize, size, crc = members[name]
+    if data[off:off + 4] != _LOCAL:
+        raise ValueError(f"{name}: bad local header")
+    nlen, xlen = struct.unpack_from("<HH", data, off + 26)
+    start = off + 30 + nlen + xlen
+    raw = data[start:start + csize]
+    if len(raw) != csize:
+        raise ValueError(f"{name}: truncated")
+    body = raw if method == 0 else zlib.decompress(raw, -15)
+    if len(body) != size or zlib.crc32(body) != crc:
+        raise ValueError(f"{name}: CRC or size mismatch (a damaged file)")
+    return body
