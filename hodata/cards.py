@@ -97,7 +97,11 @@ def fill_card(out_dir, template=None, dest=None) -> Path:
     from hodata.report import output_stats
 
     stats = output_stats(Path(out_dir))
-    template = Path(template) if template else cards_dir() / f"{stats['dataset']}.md"
+    if template:
+        template = Path(template)
+    else:  # a release's own card (ho3d_v3.md) where there is one
+        versioned = cards_dir() / f"{stats['dataset']}_{stats.get('dataset_version')}.md"
+        template = versioned if versioned.is_file() else cards_dir() / f"{stats['dataset']}.md"
     if not template.is_file():
         raise UsageError(f"--template {template}: no card for {stats['dataset']}")
     text = template.read_text()

@@ -91,10 +91,11 @@ def cmd_convert(args) -> int:
     if mano_dir:
         options = dataclasses.replace(options, mano_dir=str(mano_dir))
     source = cls(args.root, options)
+    preset = source.preset(preset)
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be >= 1")
     extras = tuple(sorted(e for e in args.extras.split(",") if e))
-    opts = ConvertOptions(out=args.out, name=args.name or f"{args.dataset}-{preset.name}", shard_size=args.shard_size,
+    opts = ConvertOptions(out=args.out, name=args.name or source.default_name(preset), shard_size=args.shard_size,
                           workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
                           dry_run=args.dry_run, extras=extras, progress=not args.no_progress,
                           image_format=args.image_format, jpeg_quality=args.jpeg_quality, max_side=args.max_side)
@@ -140,9 +141,12 @@ def cmd_presets(args) -> int:
             print("\n".join(cls.PRESETS))
             continue
         print(f"{name}: {cls.description}")
-        for p in cls.PRESETS.values():
-            size = f"{p.official_size:,}" if p.official_size else "-"
-            print(f"  {p.name:<14} {size:>9}  {p.description}")
+        for release, presets in cls.preset_tables().items():
+            if release:
+                print(f" --version {release}:")
+            for p in presets.values():
+                size = f"{p.official_size:,}" if p.official_size else "-"
+                print(f"  {p.name:<14} {size:>9}  {p.description}")
     return 0
 
 
@@ -232,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--subjects", type=int, nargs="+", default=[0], help="dexycb: subject indices 0-9")
     g.add_argument("--frames", type=int, default=1, help="frames per sequence (dexycb: 0 = the real counts)")
     g.add_argument("--meta-only", action="store_true", help="dexycb: no frame files (enough for --dry-run)")
+    g.add_argument("--version", choices=("v2", "v3"), default="v2", help="ho3d: the release to imitate")
     g.add_argument("--seed", type=int, default=0)
     g.set_defaults(func=cmd_generate)
     e = sub.add_parser("eval", help="official benchmark metrics: ho3d (challenge) or dexycb (hand pose)")
@@ -241,7 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--pred", type=Path, help="ho3d: pred.json ([xyz_list, verts_list], OpenGL, HO-3D order, m)")
     e.add_argument("--gt-xyz", type=Path, help="ho3d: evaluation_xyz.json")
     e.add_argument("--gt-verts", type=Path, help="ho3d: evaluation_verts.json")
-    e.add_argument("--frames", type=int, default=11524, help="ho3d: expected frame count (v2: 11524)")
+    e.add_argument("--version", choices=("v2", "v3"), default="v2",
+                   help="ho3d: the challenge release (v2: 11,524 frames; v3: 20,137); never mix the two")
+    e.add_argument("--frames", type=int, default=None, help="ho3d: expected frame count (default: the release's)")
     e.add_argument("--results", type=Path, help="dexycb: result file (index + 63 numbers in mm per line)")
     e.add_argument("--split-dir", type=Path, help="dexycb: the converted output of the evaluated split (s0-test, ...)")
     e.add_argument("--out", type=Path, help="folder for scores.txt / scores.json (ho3d) or dexycb_hpe.json")

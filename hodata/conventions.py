@@ -71,6 +71,13 @@ MANO_CONVENTIONS = {
         "flat_hand_mean": True,
         "tips": "ho3d_v2",
     },
+    "ho3d_v3_aa48": {
+        "description": "HO-3D v3 handPose: as ho3d_aa48 (48 axis-angle, flat_hand_mean=True, handBeta, handTrans "
+        "in metres, OpenGL camera frame); fingertips of the v3-era toolkit",
+        "pose_format": "axisangle48",
+        "flat_hand_mean": True,
+        "tips": "ho3d_v3",
+    },
     "obman_grasp_aa48": {
         "description": "ObMan hand_pose: 48 axis-angle (3 global + 45) of the GraspIt grasp, flat_hand_mean=True "
         "convention, hand_trans in metres; the grasp frame is not the camera, so mano_to_cam is NaN (unknown) "
@@ -85,7 +92,8 @@ MANO_CONVENTIONS = {
 MANO_TIP_IDS = {
     "manopth": (745, 317, 444, 556, 673),
     "manopth_left": (745, 317, 445, 556, 673),
-    "ho3d_v2": (728, 353, 442, 576, 694),
+    "ho3d_v2": (728, 353, 442, 576, 694),  # the HO-3D v2 annotation code
+    "ho3d_v3": (744, 333, 444, 555, 672),  # the ho3d toolkit of the v3 / H2O-3D era (2022)
 }
 
 SIDES = ("right", "left")

@@ -38,7 +38,8 @@ def _load(out: Path) -> tuple[dict, dict]:
 
 
 def _label(manifest: dict, out: Path) -> str:
-    return f"{manifest.get('dataset')} {manifest.get('preset')}" if manifest.get("preset") else str(out)
+    version = f" {manifest['dataset_version']}" if manifest.get("dataset_version") else ""
+    return f"{manifest.get('dataset')}{version} {manifest.get('preset')}" if manifest.get("preset") else str(out)
 
 
 def _counts(values) -> dict[str, int]:
@@ -87,6 +88,7 @@ def output_stats(out: Path) -> dict:
     total_bytes = sum(s["bytes"] for s in shards)
     return {
         "dir": str(out), "label": _label(manifest, Path(out)), "dataset": manifest.get("dataset"),
+        "dataset_version": manifest.get("dataset_version"),
         "preset": manifest.get("preset"), "official_size": manifest.get("official_size"),
         "samples": n, "counts_summary": manifest.get("counts", {}), "funnel": manifest.get("filters", []),
         "counts": counts, "flags": flags, "histograms": hists,

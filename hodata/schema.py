@@ -5,7 +5,9 @@ A sample is stored in a shard as these tar members (``<key>.<field>``):
 =================  ==========================================================================
 ``rgb.jpg|png``    the source image bytes, unchanged (one extension per output)
 ``meta.json``      identifiers, side, object id, image size, flags, MANO convention tag
-``<name>.npy``     every array of ``ARRAY_FIELDS``: float32, fixed shape, NaN = not available
+``<name>.npy``     every array of ``ARRAY_FIELDS``: float32, fixed shape, NaN = not available;
+                   plus the ``OPTIONAL_ARRAY_FIELDS`` the source declares (in every sample of
+                   its outputs, NaN where a frame lacks it)
 ``depth.png``      optional extra (``--with depth``): uint16 millimetres, 0 = no depth
 ``seg.png``        optional extra (``--with seg``): uint8 labels, 255 = hand (per-dataset codes)
 =================  ==========================================================================
@@ -52,13 +54,19 @@ ARRAY_FIELDS = (
     ArrayField("obj_corners3d", (8, 3), "m", "grasped object's 3D box corners, camera frame, where the source gives them"),
 )
 ARRAY_SHAPES = {f.name: f.shape for f in ARRAY_FIELDS}
+# Arrays only some sources have; a source lists the ones it writes (Source.optional_arrays).
+OPTIONAL_ARRAY_FIELDS = (
+    ArrayField("hand_vert_contact", (778,), "", "per MANO vertex, the source's hand-object contact value (HO-3D v3 "
+                                                "handVertContact), as given"),
+)
+OPTIONAL_SHAPES = {f.name: f.shape for f in OPTIONAL_ARRAY_FIELDS}
 
 FLAGS = ("has_hand3d", "has_root3d", "has_hand2d", "has_hand_verts", "has_mano", "has_obj_pose")
 EXTRAS = {"depth": "depth.png", "seg": "seg.png"}
 
 
 def nan_array(name: str) -> np.ndarray:
-    return np.full(ARRAY_SHAPES[name], np.nan, dtype=ARRAY_DTYPE)
+    return np.full(ARRAY_SHAPES.get(name) or OPTIONAL_SHAPES[name], np.nan, dtype=ARRAY_DTYPE)
 
 
 def _finite(a: np.ndarray) -> bool:
@@ -119,18 +127,20 @@ class Sample:
 
 
 def make_sample(*, key, dataset, image, ids, side, object_id="", arrays=None, mano_convention="none",
-                extras=None, extra_meta=None) -> Sample:
+                extras=None, extra_meta=None, optional_arrays=()) -> Sample:
     """Build a sample, filling missing arrays with NaN and reading the image header.
+    ``optional_arrays``: the ``OPTIONAL_ARRAY_FIELDS`` this sample's source writes.
 
     Raises SampleError for anything that would make a bad sample.
     """
     fmt, w, h = images.probe(image)
     full = {}
     given = dict(arrays or {})
-    unknown = set(given) - set(ARRAY_SHAPES)
+    shapes = {**ARRAY_SHAPES, **{n: OPTIONAL_SHAPES[n] for n in optional_arrays}}
+    unknown = set(given) - set(shapes)
     if unknown:
         raise ValueError(f"unknown array fields {sorted(unknown)}")
-    for name, shape in ARRAY_SHAPES.items():
+    for name, shape in shapes.items():
         a = given.get(name)
         if a is None:
             full[name] = nan_array(name)
@@ -159,7 +169,10 @@ def validate(s: Sample, expected_extras: tuple[str, ...] | None = None) -> list[
         p.append(f"side {s.side!r} not in {conventions.SIDES}")
     if s.mano_convention not in conventions.MANO_CONVENTIONS:
         p.append(f"unknown MANO convention {s.mano_convention!r}")
-    for name, shape in ARRAY_SHAPES.items():
+    optional = {n: OPTIONAL_SHAPES[n] for n in s.arrays if n in OPTIONAL_SHAPES}
+    for n in set(s.arrays) - set(ARRAY_SHAPES) - set(optional):
+        p.append(f"unknown array {n}")
+    for name, shape in {**ARRAY_SHAPES, **optional}.items():
         a = s.arrays.get(name)
         if a is None:
             p.append(f"missing array {name}")
@@ -212,6 +225,9 @@ def encode(s: Sample) -> dict[str, bytes]:
     out = {"__key__": s.key, f"rgb.{s.image_format}": s.image, "meta.json": dumps_json(s.meta())}
     for name in ARRAY_SHAPES:
         out[f"{name}.npy"] = npio.npy_bytes(s.arrays[name])
+    for name in OPTIONAL_SHAPES:
+        if name in s.arrays:
+            out[f"{name}.npy"] = npio.npy_bytes(s.arrays[name])
     for extra, data in s.extras.items():
         out[EXTRAS[extra]] = data
     return out
@@ -230,9 +246,11 @@ def decode(fields: dict[str, bytes]) -> Sample:
     if image is None:
         raise SampleError(f"rgb.{fmt} missing")
     arrays = {}
-    for name in ARRAY_SHAPES:
+    for name in (*ARRAY_SHAPES, *OPTIONAL_SHAPES):
         data = fields.get(f"{name}.npy")
         if data is None:
+            if name in OPTIONAL_SHAPES:
+                continue
             raise SampleError(f"{name}.npy missing")
         try:
             arrays[name] = npio.npy_load(data)

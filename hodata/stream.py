@@ -82,6 +82,18 @@ def open_output(d) -> Output:
     return o
 
 
+def check_one_release(outputs: list[Output]) -> None:
+    """Refuse outputs of two releases of one dataset (HO-3D v2 and v3): their annotations and
+    benchmarks differ, and numbers of one must never be reported as the other's."""
+    seen: dict[str, tuple] = {}
+    for o in outputs:
+        dataset, version = o.manifest.get("dataset"), o.manifest.get("dataset_version")
+        if dataset in seen and seen[dataset][0] != version:
+            raise UsageError(f"{o.dir} is {dataset} {version or 'unversioned'} but {seen[dataset][1]} is {dataset} "
+                             f"{seen[dataset][0] or 'unversioned'}: releases of one dataset are never mixed")
+        seen.setdefault(dataset, (version, o.dir))
+
+
 # --- one sample: hodata.crops (numpy only) ---------------------------------------------
 def collate(items: list[dict]) -> dict:
     out = {}
@@ -230,6 +242,7 @@ class StreamLoader:
             raise UsageError("no output directories given")
         self.cfg = cfg
         self.outputs = [open_output(d) for d in cfg.dirs]
+        check_one_release(self.outputs)
         self.rank, self.world = _rank_world(cfg)
         total = sum(o.size for o in self.outputs)
         if cfg.mode == "train":

@@ -90,7 +90,8 @@ def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, pl
     tinfo = json.loads((out / OBJECTS_INFO).read_text()) if (out / OBJECTS_INFO).exists() else {}
     manifest = {
         "tool": "hodata", "tool_version": __version__, "schema_version": schema.SCHEMA_VERSION,
-        "dataset": source.name, "preset": preset.name, "preset_description": preset.description,
+        "dataset": source.name, **({"dataset_version": source.dataset_version} if source.dataset_version else {}),
+        "preset": preset.name, "preset_description": preset.description,
         "official_size": preset.official_size, "name": opts.name,
         "source_root": str(source.root.resolve()), "licence": source.licence, "dry_run": dry_run,
         "options": source.fingerprint(), "extras": sorted(opts.extras),
@@ -100,7 +101,8 @@ def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, pl
                                   "17-20 little)",
                         "missing": "NaN arrays; flags in meta.json"},
         "fields": {f.name: {"shape": list(f.shape), "dtype": "float32", "unit": f.unit, "description": f.description}
-                   for f in schema.ARRAY_FIELDS},
+                   for f in schema.ARRAY_FIELDS
+                   + tuple(f for f in schema.OPTIONAL_ARRAY_FIELDS if f.name in source.optional_arrays)},
         "id_columns": dict(source.id_columns), "index_columns": dict(source.index_columns),
         "filters": funnel, "counts": counts, "warnings": source.warnings,
         "objects": {"file": OBJECTS, "count": len(tinfo.get("objects", {})),

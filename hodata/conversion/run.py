@@ -23,7 +23,7 @@ def convert(source: Source, preset: Preset | str, opts: ConvertOptions) -> dict:
     """Run (or resume) one conversion into ``opts.out``; returns the summary dict."""
     opts = dataclasses.replace(opts, out=Path(opts.out))
     try:
-        return _convert(source, source.resolve_preset(preset), opts)
+        return _convert(source, source.preset(preset), opts)
     except OSError as e:
         if e.errno not in DISK_FULL_ERRNOS:
             raise

@@ -78,6 +78,9 @@ def _read_one(ctx: pool.WorkerContext, row: dict, opts: ConvertOptions, extras: 
     sample = source.read(row, extras)  # make_sample has validated it against the schema
     if set(sample.extras) != set(extras):
         raise SampleError(f"extras {sorted(sample.extras)} != requested {sorted(extras)}")
+    optional = tuple(n for n in sample.arrays if n in schema.OPTIONAL_SHAPES)
+    if set(optional) != set(source.optional_arrays):  # every sample of an output has the same members
+        raise SampleError(f"optional arrays {sorted(optional)} != the source's {sorted(source.optional_arrays)}")
     if sample.key != row["key"]:
         raise SampleError(f"source returned key {sample.key!r} for {row['key']!r}")
     if objects is not None and sample.object_id and sample.flags["has_obj_pose"] and sample.object_id not in objects:

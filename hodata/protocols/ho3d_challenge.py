@@ -1,4 +1,5 @@
-"""The HO-3D v2 challenge protocol: ``pred.json`` (writing it from hodata-convention predictions)
+"""The HO-3D challenge protocol (v2 and v3: one evaluation script, its frame count per release):
+``pred.json`` (writing it from hodata-convention predictions)
 and the challenge's scores, reproducing the official evaluation script's behaviour — Procrustes
 with reflection allowed and separate fits for joints and vertices, scale/translation alignment on
 wrist→middle-1, F-scores with strict < at 5 and 15 mm on aligned and unaligned vertices, PCK with
@@ -15,7 +16,8 @@ from hodata import conventions, metrics
 from hodata.errors import UsageError
 
 NAME = "ho3d"
-HO3D_EVAL_FRAMES = 11524
+HO3D_EVAL_FRAMES = 11524  # v2
+EVAL_FRAMES = {"v2": 11524, "v3": 20137}  # evaluation.txt lines of each release (the toolkit's db_size)
 HO3D_THRESHOLDS = np.linspace(0.0, 0.05, 100)     # metres
 HO3D_KEYS = ("xyz_mean3d", "xyz_auc3d", "xyz_procrustes_al_mean3d", "xyz_procrustes_al_auc3d",
              "xyz_scale_trans_al_mean3d", "xyz_scale_trans_al_auc3d", "mesh_mean3d", "mesh_auc3d",
@@ -47,8 +49,9 @@ def write_ho3d_pred(path, joints, verts) -> None:
     Path(path).write_text(json.dumps([xyz, mesh]))
 
 
-def evaluate_ho3d(pred, gt_xyz, gt_verts, expected_frames: int | None = HO3D_EVAL_FRAMES) -> dict:
-    """The HO-3D v2 challenge scores (official key names; means in cm, AUC and F as fractions)."""
+def evaluate_ho3d(pred, gt_xyz, gt_verts, expected_frames: int | None = HO3D_EVAL_FRAMES,
+                  version: str = "v2") -> dict:
+    """The HO-3D challenge scores (official key names; means in cm, AUC and F as fractions)."""
     if not (isinstance(pred, list) and len(pred) == 2):
         raise UsageError("pred.json must be a list [xyz_list, verts_list]")
     xyz_p, verts_p = pred
@@ -56,7 +59,10 @@ def evaluate_ho3d(pred, gt_xyz, gt_verts, expected_frames: int | None = HO3D_EVA
     if len(gt_verts) != n or len(xyz_p) != n or len(verts_p) != n:
         raise UsageError(f"frame counts differ: pred {len(xyz_p)}/{len(verts_p)}, gt {n}/{len(gt_verts)}")
     if expected_frames is not None and n != expected_frames:
-        raise UsageError(f"HO-3D v2 evaluation has {expected_frames} frames, got {n} (use --frames to override)")
+        other = [v for v, k in EVAL_FRAMES.items() if k == n and v != version]
+        hint = f": these are {other[0]} files — pass --version {other[0]} (v2 and v3 never mix)" if other else \
+            " (use --frames to override)"
+        raise UsageError(f"HO-3D {version} evaluation has {expected_frames} frames, got {n}{hint}")
     if n and np.asarray(verts_p[0]).shape != np.asarray(gt_verts[0]).shape:
         raise UsageError("predicted meshes do not have the ground truth's 778 vertices; the official evaluator's "
                          "fallback for that case (mesh scores -1, joint-fit alignment) is not reproduced")
@@ -104,9 +110,9 @@ def write_ho3d_scores(out_dir, scores: dict) -> None:
     (out / "scores.json").write_text(json.dumps({k: scores[k] for k in HO3D_KEYS}, indent=1) + "\n")
 
 
-def run_ho3d(pred_path, gt_xyz_path, gt_verts_path, out_dir, expected_frames=HO3D_EVAL_FRAMES) -> dict:
+def run_ho3d(pred_path, gt_xyz_path, gt_verts_path, out_dir, expected_frames=HO3D_EVAL_FRAMES, version="v2") -> dict:
     scores = evaluate_ho3d(_load_json(pred_path, "--pred"), _load_json(gt_xyz_path, "--gt-xyz"),
-                           _load_json(gt_verts_path, "--gt-verts"), expected_frames)
+                           _load_json(gt_verts_path, "--gt-verts"), expected_frames, version)
     write_ho3d_scores(out_dir, scores)
     return scores
 
@@ -123,14 +129,20 @@ def write_submission(out_dir, output, keys, joints, verts, has_root) -> dict:
     if not np.asarray(has_root).all():
         raise UsageError("HO-3D evaluation output without root joints; cannot write pred.json")
     write_ho3d_pred(Path(out_dir) / "pred.json", joints, verts)
-    return {"pred_json_uses_gt_root": True}
+    version = output.manifest.get("dataset_version", "v2")
+    expected = EVAL_FRAMES.get(version)
+    complete = len(keys) == expected
+    return {"pred_json_uses_gt_root": True, "ho3d_version": version,
+            "pred_json_frames": len(keys), "pred_json_complete": complete,
+            "challenge": f"HO-3D {version} (CodaLab competition {'4318' if version == 'v2' else '4393'})"}
 
 
 def run_cli(args) -> int:
     for opt in ("pred", "gt_xyz", "gt_verts", "out"):
         if getattr(args, opt) is None:
             raise UsageError(f"eval ho3d needs --{opt.replace('_', '-')}")
-    scores = run_ho3d(args.pred, args.gt_xyz, args.gt_verts, args.out, expected_frames=args.frames)
+    frames = args.frames if args.frames is not None else EVAL_FRAMES[args.version]
+    scores = run_ho3d(args.pred, args.gt_xyz, args.gt_verts, args.out, expected_frames=frames, version=args.version)
     for k in HO3D_KEYS:
         print(f"{k}: {scores[k]:f}")
     print(ho3d_paper_line(scores))

@@ -238,6 +238,39 @@ class Source(ABC):
         raise unknown("--split", name, cls.PRESETS) from None
 
     @classmethod
+    def preset_tables(cls) -> dict[str, dict[str, Preset]]:
+        """Presets per dataset release, for listing ({"": PRESETS} for a dataset with one)."""
+        return {"": cls.PRESETS}
+
+    def presets(self) -> dict[str, Preset]:
+        """This source's presets (a source whose official sizes depend on its options, such as
+        HO-3D's --version, overrides it)."""
+        return self.PRESETS
+
+    def preset(self, preset: Preset | str) -> Preset:
+        """The preset of this source that ``preset`` names (see ``resolve_preset``)."""
+        name = preset.name if isinstance(preset, Preset) else self.resolve_preset(preset).name
+        if name not in self.presets():
+            raise UsageError(f"--split {name}: not a {self.name} preset")
+        return self.presets()[name]
+
+    @property
+    def dataset_version(self) -> str | None:
+        """The dataset release this source reads, where a dataset has several (HO-3D v2 / v3):
+        recorded in the manifest, and outputs of different releases are never mixed."""
+        return None
+
+    @property
+    def optional_arrays(self) -> tuple[str, ...]:
+        """The ``schema.OPTIONAL_ARRAY_FIELDS`` every sample of this source carries."""
+        return ()
+
+    def default_name(self, preset: Preset) -> str:
+        """The shard name prefix (``--name``) when none is given."""
+        version = f"-{self.dataset_version}" if self.dataset_version else ""
+        return f"{self.name}{version}-{preset.name}"
+
+    @classmethod
     def cli_options(cls) -> list["CliOption"]:
         """The dataset's own ``convert`` options, as data: the command line adds each flag once,
         and two sources that share a flag (DexYCB and FHB: ``--contact-mm``) must declare it
@@ -272,8 +305,8 @@ class Source(ABC):
         from the row, a schema violation names the image file it came with, and an image that
         is not ``size`` (width, height) is rejected with ``size_note`` saying what it should be."""
         try:
-            sample = schema.make_sample(key=row["key"], dataset=self.name,
-                                        ids={c: row[c] for c in self.id_columns}, **fields)
+            sample = schema.make_sample(key=row["key"], dataset=self.name, ids={c: row[c] for c in self.id_columns},
+                                        optional_arrays=self.optional_arrays, **fields)
         except SampleError as e:
             raise SampleError(f"{image_path}: {e}") from None
         if (sample.width, sample.height) != tuple(size):

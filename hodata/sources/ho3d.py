@@ -79,6 +79,32 @@ PRESETS = {
                           params={"list": "train", "only_captures": VALIDATION_CAPTURES}),
 }
 
+
+@dataclass(frozen=True)
+class Release:
+    """What differs between the HO-3D releases (everything else — layout, meta keys, frames,
+    joint order — is shared)."""
+
+    version: str
+    image_ext: str           # rgb/<id>.<ext>
+    official_sizes: dict     # list -> frames in the toolkit's db_size
+    mano_convention: str
+    key_prefix: str          # distinct per release, so keys of v2 and v3 never collide
+    fingertips: str          # conventions.MANO_TIP_IDS entry for MANO-derived joints
+
+
+RELEASES = {
+    "v2": Release("v2", "png", {"train": 66034, "evaluation": 11524}, "ho3d_aa48", "ho3d", "ho3d_v2"),
+    # v3: refined annotations, JPEG frames; calibration/ and manual_annotations/ are not read.
+    "v3": Release("v3", "jpg", {"train": 78297, "evaluation": 20137}, "ho3d_v3_aa48", "ho3dv3", "ho3d_v3"),
+}
+PRESETS_BY_RELEASE = {
+    version: {name: dataclasses.replace(
+        p, description=f"HO-3D {version}: {p.description}",
+        official_size=rel.official_sizes[p.params["list"]] if p.official_size else None)
+        for name, p in PRESETS.items()}
+    for version, rel in RELEASES.items()}
+
 # Keys each kind of meta pickle must have; others are ignored.
 TRAIN_KEYS = ("handPose", "handBeta", "handTrans", "handJoints3D", "camMat", "objRot", "objTrans",
               "objCorners3D", "objCorners3DRest", "objName")
@@ -93,11 +119,17 @@ _LINE = re.compile(r"^([A-Za-z0-9]+)/(\d{4})$")
 @dataclass(frozen=True)
 class HO3DOptions(SourceOptions):
     ycb_models: str | None = None  # default: ROOT/models
+    version: str = "v2"
+
+    def check(self) -> None:
+        if self.version not in RELEASES:
+            raise UsageError(f"--version {self.version}: expected {' or '.join(RELEASES)}")
 
 
 class HO3D(Source):
     name = "ho3d"
-    description = "HO-3D v2: 68 sequences of one right hand with 10 YCB objects, 640x480 PNG, MANO and object poses"
+    description = ("HO-3D v2 (68 sequences, PNG) and v3 (--version v3: refined poses, JPEG): one right hand with "
+                   "YCB objects, 640x480, MANO and object poses")
     licence = ("HO-3D terms of use: academic, non-commercial research only; redistributing the dataset or shards "
                "derived from it, in whole or in part, is not allowed without permission. Cite HOnnotate (CVPR 2020).")
     # frame: the 4-digit file id as a number (the key keeps the zero-padded name)
@@ -115,12 +147,34 @@ class HO3D(Source):
         models = self.options.ycb_models
         self.models_dir = Path(models) if models else self.root / "models"
         self.options = dataclasses.replace(self.options, ycb_models=str(self.models_dir))
+        self.release = RELEASES[self.options.version]
         self._first_object: dict[str, str] = {}
+
+    @classmethod
+    def preset_tables(cls):
+        return PRESETS_BY_RELEASE
+
+    def presets(self):
+        return PRESETS_BY_RELEASE[self.release.version]
+
+    @property
+    def dataset_version(self) -> str:
+        return self.release.version
+
+    def default_name(self, preset: Preset) -> str:
+        # v2 outputs keep their historical name (ho3d-train); v3 outputs say so (ho3d-v3-train)
+        return f"ho3d-{preset.name}" if self.release.version == "v2" else super().default_name(preset)
+
+    @property
+    def optional_arrays(self) -> tuple[str, ...]:
+        return ("hand_vert_contact",) if self.release.version == "v3" else ()
 
     @classmethod
     def cli_options(cls) -> list[CliOption]:
         return [CliOption("--ycb-models", type=Path, default=None,
-                          help="YCB models folder with <objName>/textured_simple.obj (default: ROOT/models)")]
+                          help="YCB models folder with <objName>/textured_simple.obj (default: ROOT/models)"),
+                CliOption("--version", choices=tuple(RELEASES), default="v2",
+                          help="ho3d: the release the tree is (v2: PNG frames; v3: JPEG frames, refined poses)")]
 
     # --- planning -------------------------------------------------------------
     def list_lines(self, folder: str) -> list[tuple[str, str]]:
@@ -167,7 +221,7 @@ class HO3D(Source):
             cap = capture_of(seq)
             if (only is not None and cap not in only) or (exclude is not None and cap in exclude):
                 continue
-            cols["key"].append(f"ho3d_{folder}_{seq}_{frame}")
+            cols["key"].append(f"{self.release.key_prefix}_{folder}_{seq}_{frame}")
             cols["object_id"].append(self._object_of(folder, seq))
             cols["sequence"].append(seq)
             cols["frame"].append(int(frame))
@@ -221,21 +275,43 @@ class HO3D(Source):
                           mano_betas=checked_array(meta, "handBeta", [(10,)], path),
                           mano_trans=checked_array(meta, "handTrans", [(3,)], path),
                           mano_to_cam=MANO_TO_CAM)
-            verts = self.mano_vertices(arrays, "ho3d_aa48", "right")
+            verts = self.mano_vertices(arrays, self.release.mano_convention, "right")
             if verts is not None:
                 arrays["hand_verts"] = verts
-        img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']:04d}.png"
+            if "hand_vert_contact" in self.optional_arrays and meta.get("handVertContact") is not None:
+                arrays["hand_vert_contact"] = checked_array(meta, "handVertContact", [(778,), (778, 1)],
+                                                            path).reshape(778)
+        img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']:04d}.{self.release.image_ext}"
         image = read_image(img_path)
-        return self.make_sample(row, img_path, IMAGE_SIZE, f"expected {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HO-3D v2)",
+        return self.make_sample(row, img_path, IMAGE_SIZE,
+                                f"expected {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HO-3D {self.release.version})",
                                 image=image, side="right", object_id=obj_name, arrays=arrays,
-                                mano_convention="none" if evaluation else "ho3d_aa48", extra_meta=extra)
+                                mano_convention="none" if evaluation else self.release.mano_convention,
+                                extra_meta=extra)
 
     def manifest_extra(self, preset: Preset) -> dict:
         p = preset.params
-        return {"ho3d": {"version": "v2", "list_file": LIST_FILES[p["list"]],
+        folder = p["list"]
+        tips = conventions.MANO_TIP_IDS[self.release.fingertips]
+        tip_source = "annotation code" if self.release.version == "v2" else "toolkit of the v3 era"
+        return {"ho3d": {"version": self.release.version, "list_file": LIST_FILES[folder],
                          "validation_captures": list(VALIDATION_CAPTURES) if preset.name.startswith("capture-") else None,
                          "native_frame": "OpenGL camera, converted with C = diag(1, -1, -1)",
                          "native_joint_order": "HO-3D (MANO 16 + tips), reordered with "
                                                f"{list(conventions.HO3D_TO_STANDARD)}",
-                         "fingertips": "HO-3D v2 annotation ids 728/353/442/576/694 (for MANO-derived joints)",
+                         "fingertips": f"HO-3D {self.release.version} {tip_source} ids "
+                                       f"{'/'.join(map(str, tips))} (for MANO-derived joints)",
+                         # The release's list file against what the folder holds: frames with an
+                         # image but no line are not part of the split (the v3 README's total
+                         # of annotated images is larger than its two lists).
+                         "frames_listed": len(self.list_lines(folder)),
+                         "frames_on_disk": self._frames_on_disk(folder),
                          "models": str(self.models_dir)}}
+
+    def _frames_on_disk(self, folder: str) -> int:
+        n = 0
+        for seq in sorted((self.root / folder).iterdir()):
+            rgb = seq / "rgb"
+            if rgb.is_dir():
+                n += sum(1 for e in rgb.iterdir() if e.name.endswith(f".{self.release.image_ext}"))
+        return n
