@@ -96,7 +96,10 @@ def counts_block(stats: dict) -> str:
 def fill_card(out_dir, template=None, dest=None) -> Path:
     from hodata.report import output_stats
 
-    stats = output_stats(Path(out_dir))
+    from hodata import remote
+
+    url = str(out_dir) if remote.is_url(str(out_dir)) else None
+    stats = output_stats(url or Path(out_dir))
     if template:
         template = Path(template)
     else:  # a release's own card (ho3d_v3.md) where there is one
@@ -112,10 +115,19 @@ def fill_card(out_dir, template=None, dest=None) -> Path:
     filled = _with_configs(text[:i] + counts_block(stats) + text[j:], stats["preset"] or "train")
     from hodata.output import CARD, CROISSANT
 
-    dest = Path(dest) if dest else Path(out_dir) / CARD
-    dest.write_text(filled)
     from hodata import croissant
 
+    if url and not dest:  # a remote output: written here, then uploaded beside the shards
+        import tempfile
+
+        folder = Path(tempfile.mkdtemp(prefix="hodata-card-"))
+        (folder / CARD).write_text(filled)
+        croissant.write(url, folder / CROISSANT)
+        for name in (CARD, CROISSANT):
+            remote.upload(folder / name, remote.join(url, name))
+        return remote.join(url, CARD)
+    dest = Path(dest) if dest else Path(out_dir) / CARD
+    dest.write_text(filled)
     croissant.write(out_dir, dest.with_name(CROISSANT))
     return dest
 

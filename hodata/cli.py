@@ -50,7 +50,12 @@ def _add_convert_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", required=True, help=f"dataset source ({', '.join(sorted(SOURCES))})")
     p.add_argument("--root", required=True, type=Path, help="root of the dataset as downloaded")
     p.add_argument("--split", required=True, help="preset (see `hodata presets`)")
-    p.add_argument("--out", required=True, type=Path, help="directory that receives shards, index and manifest")
+    p.add_argument("--out", required=True, type=location,
+                   help="directory that receives shards, index and manifest, or an object-storage URL "
+                        "(s3://bucket/prefix, gs://…): shards are staged locally and uploaded one by one")
+    p.add_argument("--staging", type=Path, default=None,
+                   help="with a URL --out: the local folder shards are written in before upload "
+                        "(default: under ~/.cache/hodata/staging)")
     p.add_argument("--name", help="shard name prefix (default: <dataset>-<split>)")
     p.add_argument("--shard-size", type=int, default=1000, help="samples per shard (default 1000)")
     p.add_argument("--workers", type=int, default=max(1, min(os.cpu_count() or 1, 8)), help="local processes")
@@ -95,8 +100,14 @@ def cmd_convert(args) -> int:
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be >= 1")
     extras = tuple(sorted(e for e in args.extras.split(",") if e))
-    opts = ConvertOptions(out=args.out, name=args.name or source.default_name(preset), shard_size=args.shard_size,
-                          workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
+    remote_out = None
+    out = args.out
+    if isinstance(out, str):  # a URL: stage locally, upload shard by shard
+        from hodata.conversion.remote_out import staging_dir
+
+        remote_out, out = out, staging_dir(out, args.staging)
+    opts = ConvertOptions(out=out, remote_out=remote_out, name=args.name or source.default_name(preset),
+                          shard_size=args.shard_size, workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
                           dry_run=args.dry_run, extras=extras, progress=not args.no_progress,
                           image_format=args.image_format, jpeg_quality=args.jpeg_quality, max_side=args.max_side)
     for w in source.warnings:
@@ -108,6 +119,13 @@ def cmd_convert(args) -> int:
         return 1
     print(summary["line"])
     return 0
+
+
+def location(text: str):
+    """A command-line folder: a local path, or an fsspec URL (s3://, gs://, https://) kept as text."""
+    from hodata import remote
+
+    return remote.location(text)
 
 
 def cmd_verify(args) -> int:
@@ -182,7 +200,7 @@ def cmd_inspect(args) -> int:
 
     if args.key is None and args.index is None and not args.grid:
         raise UsageError("inspect needs --key KEY, --index I or --grid N")
-    if not Path(args.dir).is_dir():
+    if isinstance(args.dir, Path) and not args.dir.is_dir():
         raise UsageError(f"{args.dir}: not a directory")
     print(inspect(args.dir, args.out, key=args.key, index=args.index, grid=args.grid, seed=args.seed))
     return 0
@@ -221,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_convert_args(c)
     c.set_defaults(func=cmd_convert)
     v = sub.add_parser("verify", help="check every shard of an output against its manifest and the schema")
-    v.add_argument("dir", type=Path)
+    v.add_argument("dir", type=location)
     v.add_argument("--no-decode", action="store_true", help="skip decoding the images (checksums and arrays only)")
     v.add_argument("--workers", type=int, default=1, help="check shards in N processes")
     v.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -250,15 +268,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ho3d: the challenge release (v2: 11,524 frames; v3: 20,137); never mix the two")
     e.add_argument("--frames", type=int, default=None, help="ho3d: expected frame count (default: the release's)")
     e.add_argument("--results", type=Path, help="dexycb: result file (index + 63 numbers in mm per line)")
-    e.add_argument("--split-dir", type=Path, help="dexycb: the converted output of the evaluated split (s0-test, ...)")
+    e.add_argument("--split-dir", type=location, help="dexycb: the converted output of the evaluated split (s0-test, ...)")
     e.add_argument("--out", type=Path, help="folder for scores.txt / scores.json (ho3d) or dexycb_hpe.json")
     e.set_defaults(func=cmd_eval)
     st = sub.add_parser("stats", help="statistics report (HTML, PNG plots, stats.json) of one or more outputs")
-    st.add_argument("dirs", nargs="+", type=Path)
+    st.add_argument("dirs", nargs="+", type=location)
     st.add_argument("--out", required=True, type=Path, help="report folder")
     st.set_defaults(func=cmd_stats)
     ins = sub.add_parser("inspect", help="draw a sample with its projected joints, object points and crop box")
-    ins.add_argument("dir", type=Path)
+    ins.add_argument("dir", type=location)
     ins.add_argument("--key")
     ins.add_argument("--index", type=int)
     ins.add_argument("--grid", type=int, help="a grid of N random samples")

@@ -46,17 +46,17 @@ def describe(out_dir) -> dict:
 
     from hodata.output import INDEX, MANIFEST, Output
 
-    out = Path(out_dir)
-    m = Output.open(out, require_shards=False).manifest
+    o = Output.open(out_dir, require_shards=False)
+    m = o.manifest
     name = m.get("name") or f"{m['dataset']}-{m['preset']}"
     files = [{"@type": "cr:FileObject", "@id": s["name"], "name": s["name"], "contentUrl": s["name"],
               "encodingFormat": "application/x-tar", "contentSize": f"{s['bytes']} B", "sha256": s["sha256"]}
              for s in m["shards"]]
     for fname, fmt in ((INDEX, "application/x-parquet"), (MANIFEST, "application/json")):
-        p = out / fname
+        p = o.file(fname)
         files.append({"@type": "cr:FileObject", "@id": fname, "name": fname, "contentUrl": fname,
                       "encodingFormat": fmt, "contentSize": f"{p.stat().st_size} B", "sha256": sha256_file(p)})
-    arrow = pq.read_schema(out / INDEX)
+    arrow = pq.read_schema(o.file(INDEX))
     fields = []
     for col in arrow.names:
         t = str(arrow.field(col).type)
@@ -69,7 +69,7 @@ def describe(out_dir) -> dict:
         "description": f"{m.get('preset_description', '')} — converted by hodata {__version__} "
                        f"(schema v{schema.SCHEMA_VERSION}); local use only: {m.get('licence', '')}",
         "license": LICENCE_URLS.get(m["dataset"], "https://example.invalid/see-manifest"),
-        "url": f"file://{out.resolve()}", "version": __version__, "citeAs": CITATIONS.get(m["dataset"], ""),
+        "url": o.dir if o.is_remote else f"file://{Path(o.dir).resolve()}", "version": __version__, "citeAs": CITATIONS.get(m["dataset"], ""),
         "creator": {"@type": "sc:Organization", "name": "hodata (conversion of the original dataset)"},
         "datePublished": "2026-01-01", "keywords": ["hand-object", "3D hand pose", "webdataset", m["dataset"]],
         "distribution": files,

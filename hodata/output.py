@@ -50,14 +50,31 @@ def stats_name(name: str, i: int) -> str:
 
 
 def read_manifest(d) -> dict:
-    """The manifest of output ``d`` as a dict; UsageError naming the problem otherwise."""
-    d = Path(d)
-    path = d / MANIFEST
-    if not path.is_file():
-        raise UsageError(f"{d}: no {MANIFEST} (not a converted hodata output, or the conversion is incomplete)")
+    """The manifest of output ``d`` (a folder or a URL) as a dict; UsageError naming the problem
+    otherwise."""
+    from hodata import remote
+
+    if remote.is_url(d):
+        path = remote.join(d, MANIFEST)
+        try:
+            text = remote.read_bytes(path).decode("utf-8", "replace")
+        except FileNotFoundError:
+            raise UsageError(f"{d}: no {MANIFEST} (not a converted hodata output, or the conversion is incomplete)") \
+                from None
+        except OSError as e:
+            raise UsageError(f"{d}: {e}") from None
+    else:
+        d = remote.local_path(d)
+        path = d / MANIFEST
+        if not path.is_file():
+            raise UsageError(f"{d}: no {MANIFEST} (not a converted hodata output, or the conversion is incomplete)")
+        try:
+            text = path.read_text()
+        except OSError as e:
+            raise UsageError(f"{path}: not readable ({e})") from None
     try:
-        m = json.loads(path.read_text())
-    except (ValueError, RecursionError, OSError) as e:
+        m = json.loads(text)
+    except (ValueError, RecursionError) as e:
         raise UsageError(f"{path}: not readable JSON ({type(e).__name__})") from None
     if not isinstance(m, dict):
         raise UsageError(f"{path}: not a manifest (a {type(m).__name__})")
@@ -66,22 +83,27 @@ def read_manifest(d) -> dict:
 
 @dataclass
 class Output:
-    """A converted output: its manifest, shard list, index, object table and samples by key."""
+    """A converted output: its manifest, shard list, index, object table and samples by key.
+    ``dir`` is a local folder or, for an output on object storage, its URL (a ``str``): then the
+    small files are fetched once into a private folder and shards through the shard cache."""
 
-    dir: Path
+    dir: Path | str
     manifest: dict
     _objects: object = field(default=None, repr=False)
     _keys: dict | None = field(default=None, repr=False)
     _offsets: dict = field(default_factory=dict, repr=False)
+    cache: object = field(default=None, repr=False)  # hodata.remote.ShardCache of a remote output
+    _local: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def open(cls, d, *, require_shards: bool = True) -> "Output":
+    def open(cls, d, *, require_shards: bool = True, cache=None) -> "Output":
         """Open output ``d``; with ``require_shards`` a dry-run plan or an output without samples
-        is a UsageError (the loader needs samples; the report does not)."""
-        from hodata import schema
+        is a UsageError (the loader needs samples; the report does not). ``cache``: the
+        ``ShardCache`` of a remote output (default: the user's cache folder)."""
+        from hodata import remote, schema
 
-        d = Path(d)
         m = read_manifest(d)
+        d = d.rstrip("/") if remote.is_url(d) else remote.local_path(d)
         if m.get("schema_version") != schema.SCHEMA_VERSION:
             raise UsageError(f"{d}: schema version {m.get('schema_version')} but this hodata reads "
                              f"{schema.SCHEMA_VERSION}; convert again with this version")
@@ -90,20 +112,63 @@ class Output:
                 raise UsageError(f"{d}: a --dry-run plan has no shards")
             if not any(s.get("samples", 0) > 0 for s in m.get("shards", [])):
                 raise UsageError(f"{d}: no samples")
-        return cls(d, m)
+        if remote.is_url(d) and cache is None:
+            cache = remote.ShardCache()
+        return cls(d, m, cache=cache)
+
+    @property
+    def is_remote(self) -> bool:
+        return isinstance(self.dir, str)
+
+    def file(self, name: str) -> Path:
+        """A local path of the output's file ``name`` (fetched once for a remote output; a
+        missing remote file gives a path that does not exist)."""
+        if not self.is_remote:
+            return self.dir / name
+        if name not in self._local:
+            import tempfile
+
+            from hodata import remote
+
+            folder = self._local.setdefault("", Path(tempfile.mkdtemp(prefix="hodata-remote-")))
+            dest = folder / name
+            try:
+                remote.download(remote.join(self.dir, name), dest)
+            except FileNotFoundError:
+                pass
+            self._local[name] = dest
+        return self._local[name]
+
+    def shard_file(self, shard) -> Path:
+        """The local file of a shard (a name, or an entry of ``shards``): a remote shard is
+        fetched through the cache, under a name that includes its sha256, so a re-converted
+        output never reads a stale copy."""
+        name = str(shard).rstrip("/").rsplit("/", 1)[-1]
+        if not self.is_remote:
+            return self.dir / name
+        known = self._local.get(("shard", name))
+        if known is not None and known.is_file():  # fetched by this process and not evicted since
+            return known
+        from hodata import remote
+
+        if "shas" not in self._local:
+            self._local["shas"] = {s["name"]: s.get("sha256", "") for s in self.manifest.get("shards", [])}
+        path = self.cache.fetch(remote.join(self.dir, name), self._local["shas"].get(name, ""))
+        self._local[("shard", name)] = path
+        return path
 
     # --- paths -----------------------------------------------------------------------
     @property
     def index_path(self) -> Path:
-        return self.dir / INDEX
+        return self.file(INDEX)
 
     @property
     def rejects_path(self) -> Path:
-        return self.dir / REJECTS
+        return self.file(REJECTS)
 
     @property
     def objects_path(self) -> Path:
-        return self.dir / OBJECTS
+        return self.file(OBJECTS)
 
     @property
     def dataset(self) -> str:
@@ -115,9 +180,13 @@ class Output:
 
     # --- contents ----------------------------------------------------------------------
     @property
-    def shards(self) -> list[tuple[Path, int]]:
-        """(path, samples) of every shard that holds samples, in order."""
-        return [(self.dir / s["name"], int(s["samples"])) for s in self.manifest.get("shards", []) if s["samples"] > 0]
+    def shards(self) -> list[tuple[Path | str, int]]:
+        """(path or URL, samples) of every shard that holds samples, in order; ``shard_file``
+        gives the local file to read."""
+        from hodata import remote
+
+        where = (lambda n: remote.join(self.dir, n)) if self.is_remote else (lambda n: self.dir / n)
+        return [(where(s["name"]), int(s["samples"])) for s in self.manifest.get("shards", []) if s["samples"] > 0]
 
     @property
     def size(self) -> int:
@@ -136,7 +205,7 @@ class Output:
         if self._objects is None and self.objects_path.is_file():
             from hodata.objects import ObjectTable
 
-            self._objects = ObjectTable.load(self.objects_path, self.dir / OBJECTS_INFO)
+            self._objects = ObjectTable.load(self.objects_path, self.file(OBJECTS_INFO))
         return self._objects
 
     def rejects(self) -> list[dict]:
@@ -145,33 +214,36 @@ class Output:
         return [json.loads(line) for line in self.rejects_path.read_text().splitlines() if line.strip()]
 
     # --- samples by key ----------------------------------------------------------------
-    def shard_of(self, key: str) -> Path:
+    def shard_of(self, key: str) -> str:
+        """The name of the shard that holds ``key``."""
         if self._keys is None:
             rows = self.index(["key", "shard"]).to_pylist()
             self._keys = {r["key"]: r["shard"] for r in rows}
         if key not in self._keys:
-            raise UsageError(f"{key}: not in {self.index_path}")
-        return self.dir / self._keys[key]
+            raise UsageError(f"{key}: not in the index of {self.dir}")
+        return self._keys[key]
 
-    def member_offsets(self, shard: Path) -> dict:
+    def member_offsets(self, shard) -> dict:
         """key -> {field: (offset, size)} of a shard (cached for the last few shards)."""
         from hodata import tario
 
-        if shard not in self._offsets:
+        path = self.shard_file(shard)
+        if path not in self._offsets:
             if len(self._offsets) >= 8:
                 self._offsets.pop(next(iter(self._offsets)))
-            self._offsets[shard] = tario.sample_offsets(shard)
-        return self._offsets[shard]
+            self._offsets[path] = tario.sample_offsets(path)
+        return self._offsets[path]
 
-    def fields(self, key: str, shard: Path | None = None) -> dict[str, bytes]:
+    def fields(self, key: str, shard=None) -> dict[str, bytes]:
         """The raw members of one sample ({field: bytes}), read by offset."""
         from hodata import tario
 
         shard = shard or self.shard_of(key)
         members = self.member_offsets(shard).get(key)
         if members is None:
-            raise UsageError(f"{key}: listed in the index but not readable in {shard.name} (damaged shard?)")
-        return tario.read_members(shard, members)
+            raise UsageError(f"{key}: listed in the index but not readable in {Path(str(shard)).name} "
+                             "(damaged shard?)")
+        return tario.read_members(self.shard_file(shard), members)
 
     def sample(self, key: str):
         """One decoded sample (``hodata.schema.Sample``)."""

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hodata import schema
+from hodata import remote, schema
 from hodata.errors import UsageError
 
 # Categorical columns with at most this many values get a bar plot (all go into stats.json).
@@ -87,7 +87,7 @@ def output_stats(out: Path) -> dict:
     shards = manifest.get("shards", [])
     total_bytes = sum(s["bytes"] for s in shards)
     return {
-        "dir": str(out), "label": _label(manifest, Path(out)), "dataset": manifest.get("dataset"),
+        "dir": str(out), "label": _label(manifest, out), "dataset": manifest.get("dataset"),
         "dataset_version": manifest.get("dataset_version"),
         "preset": manifest.get("preset"), "official_size": manifest.get("official_size"),
         "samples": n, "counts_summary": manifest.get("counts", {}), "funnel": manifest.get("filters", []),
@@ -233,7 +233,7 @@ def build_report(dirs, out_dir) -> dict:
     """Statistics of one or more outputs into ``out_dir``; returns the stats dict."""
     if not dirs:
         raise UsageError("stats: give at least one output directory")
-    stats = [output_stats(Path(d)) for d in dirs]
+    stats = [output_stats(d if remote.is_url(str(d)) else Path(d)) for d in dirs]
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)

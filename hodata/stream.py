@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hodata import schema, stages
+from hodata import remote, schema, stages
 from hodata.crops import crop_transform, decode_for_crop, process  # noqa: F401 (re-exported)
 from hodata.errors import UsageError
 from hodata.output import Output
@@ -72,12 +72,15 @@ class LoaderConfig:
     world_size: int | None = None
     pin_memory: bool = False            # page-locked batches, for non-blocking copies to a GPU
     reduced_decode: bool = True         # JPEG decoded at 1/2, 1/4 or 1/8 when the crop shrinks it that much
+    cache_dir: str | None = None        # remote outputs: local shard cache (default: the user's cache folder)
+    cache_bytes: int | None = None      # its size limit (default $HODATA_CACHE_BYTES or 50 GB), LRU eviction
 
 
 # --- outputs ------------------------------------------------------------------------
-def open_output(d) -> Output:
-    """An output with samples (``hodata.output.Output``), its object table loaded."""
-    o = Output.open(d)
+def open_output(d, cache=None) -> Output:
+    """An output with samples (``hodata.output.Output``), its object table loaded; ``d`` a folder
+    or a URL (its shards fetched through ``cache``)."""
+    o = Output.open(d, cache=cache)
     o.objects()
     return o
 
@@ -123,15 +126,16 @@ def _bad(counter: list, where: str, e: Exception) -> bool:
     return True
 
 
-def _tar_samples(path: Path, counter: list):
-    """(key, fields) of a shard; a truncated or corrupt shard yields what it can, then stops
-    that shard (counted and logged), never the epoch."""
+def _tar_samples(output: Output, shard, counter: list):
+    """(key, fields) of a shard; a truncated or corrupt shard — or a remote one that stays
+    unreadable after the retries — yields what it can, then stops that shard (counted and
+    logged), never the epoch."""
     from hodata.tario import iter_tar_samples
 
     try:
-        yield from iter_tar_samples(path)
-    except Exception as e:  # noqa: BLE001 - tarfile.ReadError, OSError, duplicate members
-        _bad(counter, f"rest of shard {path}", e)
+        yield from iter_tar_samples(output.shard_file(shard))
+    except Exception as e:  # noqa: BLE001 - tarfile.ReadError, OSError, duplicate members, network
+        _bad(counter, f"rest of shard {shard}", e)
 
 
 class _TrainStream(torch.utils.data.IterableDataset):
@@ -151,7 +155,7 @@ class _TrainStream(torch.utils.data.IterableDataset):
         empty = 0
         for path, _ in stages.draw_with_replacement(shards, rng):
             n = 0
-            for item in _tar_samples(path, self.bad):
+            for item in _tar_samples(self.outputs[oi], path, self.bad):
                 n += 1
                 yield item
             empty = 0 if n else empty + 1
@@ -206,7 +210,7 @@ class _EvalSamples(torch.utils.data.Dataset):
         self.items = []  # (output, key, shard path)
         for oi, o in enumerate(outputs):
             rows = o.index(["key", "shard"]).to_pylist()
-            self.items += [(oi, r["key"], o.dir / r["shard"]) for r in rows]
+            self.items += [(oi, r["key"], r["shard"]) for r in rows]
         self.bad = [0]
 
     def __len__(self):
@@ -241,7 +245,10 @@ class StreamLoader:
         if not cfg.dirs:
             raise UsageError("no output directories given")
         self.cfg = cfg
-        self.outputs = [open_output(d) for d in cfg.dirs]
+        cache = None
+        if any(remote.is_url(str(d)) for d in cfg.dirs):
+            cache = remote.ShardCache(cfg.cache_dir, cfg.cache_bytes)
+        self.outputs = [open_output(d, cache) for d in cfg.dirs]
         check_one_release(self.outputs)
         self.rank, self.world = _rank_world(cfg)
         total = sum(o.size for o in self.outputs)

@@ -83,8 +83,24 @@ def _manifest_problems(m) -> list[str]:
     return out
 
 
-def check_shard(out: Path, sh: dict, expected_keys: list[str], extras: tuple, decode_images: bool) -> dict:
-    """Problems and sample count of one shard (runs in a worker)."""
+def check_shard(out: Path, sh: dict, expected_keys: list[str], extras: tuple, decode_images: bool,
+                url: str | None = None) -> dict:
+    """Problems and sample count of one shard (runs in a worker). ``url``: the shard of a remote
+    output, fetched into ``out`` for the check and removed after it."""
+    if url is not None:
+        from hodata import remote
+
+        path = out / sh["name"]
+        try:
+            remote.download(url, path)
+        except FileNotFoundError:
+            return {"problems": [f"{sh['name']}: missing"], "samples": 0, "fields": None}
+        except OSError as e:
+            return {"problems": [f"{sh['name']}: unreadable ({e})"], "samples": 0, "fields": None}
+        try:
+            return check_shard(out, sh, expected_keys, extras, decode_images)
+        finally:
+            path.unlink(missing_ok=True)
     problems: list[str] = []
     path = out / sh["name"]
     keys: list[str] = []
@@ -214,10 +230,53 @@ def _shardindex_problems(out: Path, manifest: dict) -> list[str]:
     return [] if listed == want else [f"{SHARDINDEX}: does not list the manifest's shards"]
 
 
-def verify(out: Path, decode_images: bool = True, workers: int = 1, progress: bool = False) -> Report:
-    out = Path(out)
+def _mirror(url: str) -> Path:
+    """A local folder with the small files of the remote output ``url`` (shards are streamed)."""
+    import tempfile
+
+    from hodata import remote
+
+    folder = Path(tempfile.mkdtemp(prefix="hodata-verify-"))
+    for name in (MANIFEST, INDEX, REJECTS, SHARDINDEX, OBJECTS, OBJECTS_INFO):
+        try:
+            remote.download(remote.join(url, name), folder / name)
+        except FileNotFoundError:
+            pass
+    return folder
+
+
+def _remote_tars(url: str) -> list[str]:
+    from hodata import remote
+
+    fs = remote._filesystem(url)
+    try:
+        return [p.rstrip("/").rsplit("/", 1)[-1] for p in fs.glob(remote.join(url, "*.tar"))]
+    except Exception:  # noqa: BLE001 - a server that cannot list (plain HTTP): nothing to compare
+        return []
+
+
+def verify(out, decode_images: bool = True, workers: int = 1, progress: bool = False) -> Report:
+    """Check an output (a folder, or a URL: its shards are streamed one at a time)."""
+    from hodata import remote
+
+    url = str(out).rstrip("/") if remote.is_url(str(out)) else None
+    if url is not None:
+        import shutil
+
+        out = _mirror(url)
+        try:
+            rep = _verify(out, decode_images, workers, progress, url)
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+        rep.out = url
+        return rep
+    out = remote.local_path(out)
     if not out.is_dir():
         raise UsageError(f"{out}: not a directory")
+    return _verify(out, decode_images, workers, progress, None)
+
+
+def _verify(out: Path, decode_images: bool, workers: int, progress: bool, url: str | None) -> Report:
     rep = Report(out)
     mpath = out / MANIFEST
     if not mpath.is_file():
@@ -248,10 +307,13 @@ def verify(out: Path, decode_images: bool = True, workers: int = 1, progress: bo
     for r in index:
         by_shard.setdefault(r["shard"], []).append(r["key"])
     extras = tuple(manifest["extras"])
-    jobs = [(out, sh, by_shard.get(sh["name"], []), extras, decode_images) for sh in manifest["shards"]]
+    from hodata import remote
+
+    jobs = [(out, sh, by_shard.get(sh["name"], []), extras, decode_images,
+             remote.join(url, sh["name"]) if url else None) for sh in manifest["shards"]]
     from hodata.progress import progress as make_progress
 
-    bar = make_progress(len(jobs), f"verify {out.name}", "shard", enabled=progress)
+    bar = make_progress(len(jobs), f"verify {url.rsplit('/', 1)[-1] if url else out.name}", "shard", enabled=progress)
     results = []
     if workers > 1 and len(jobs) > 1:
         with mp.get_context("fork").Pool(workers) as pool:
@@ -277,7 +339,8 @@ def verify(out: Path, decode_images: bool = True, workers: int = 1, progress: bo
     if total != len(index):
         rep.problems.append(f"index.parquet has {len(index)} rows, shards {total}")
     listed = {s["name"] for s in manifest["shards"]}
-    unlisted = sorted(p.name for p in out.glob("*.tar") if p.name not in listed)
+    present = _remote_tars(url) if url else [p.name for p in out.glob("*.tar")]
+    unlisted = sorted(n for n in present if n not in listed)
     if unlisted:
         rep.problems.append(f"{len(unlisted)} .tar files not listed in the manifest: {', '.join(unlisted[:5])}")
     rep.problems += _index_problems(out, manifest, index_table)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hodata import protocols
+from hodata import protocols, remote
 from hodata.output import Output
 from .checkpoint import load_checkpoint
 from .config import ModelConfig
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, type=Path)
-    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--data", required=True, type=remote.location, help="an output folder or its URL")
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--contact", action="store_true", help="also penetration depth and intersection volume (slow)")
     ap.add_argument("--batch-size", type=int, default=16)

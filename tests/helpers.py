@@ -84,3 +84,12 @@ def schema_sample(**arrays):
 
     return schema.make_sample(key="k_1", dataset="t", image=jpeg_bytes(64, 48), ids={"a": 1}, side="right",
                               object_id="obj", arrays=arrays)
+
+
+def sha256s(folder) -> dict[str, str]:
+    """{relative path: sha256} of every file under ``folder``."""
+    import hashlib
+
+    folder = Path(folder)
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}

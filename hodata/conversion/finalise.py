@@ -126,22 +126,25 @@ def _write_card(out: Path) -> None:
     cards.fill_card(out)
 
 
-def summary(out: Path, source: Source, preset: Preset, plan: Plan, n_shards: int, t0: float, dry_run: bool) -> dict:
+def summary(out: Path, source: Source, preset: Preset, plan: Plan, n_shards: int, t0: float, dry_run: bool,
+            shown: str | None = None) -> dict:
+    """The run's one-line summary; ``shown``: where the output is, when not ``out`` (a bucket)."""
     m = json.loads((out / MANIFEST).read_text())
     c = m["counts"]
     dt = time.time() - t0
+    where = shown or out
     filtered = c["enumerated"] - c["after_filters"] - (plan.funnel[0].get("rejected_while_filtering", 0))
     name = f"{source.name} {preset.name}"
     if dry_run:
         line = (f"{name}: plan of {c['after_filters']} samples in {n_shards} shards "
-                f"({c['enumerated']} enumerated, {filtered} filtered out, {c['rejected']} rejected) -> {out}/{INDEX}")
+                f"({c['enumerated']} enumerated, {filtered} filtered out, {c['rejected']} rejected) -> {where}/{INDEX}")
     else:
         line = (f"{name}: {c['written']} samples in {m['num_shards']} shards, {c['rejected']} rejected, "
-                f"{filtered} filtered out -> {out} ({dt:.1f} s)")
+                f"{filtered} filtered out -> {where} ({dt:.1f} s)")
     official = m.get("official_size")
     if official:
         n = c["after_filters"] if dry_run else c["written"]
         line += f"; official size {official:,}" + ("" if n == official else f" ({n - official:+,})")
     if c["rejected"]:
-        line += f"; reasons in {out / REJECTS}"
-    return {"complete": True, "line": line, "counts": c, "out": str(out), "seconds": dt}
+        line += f"; reasons in {where}/{REJECTS}"
+    return {"complete": True, "line": line, "counts": c, "out": str(where), "seconds": dt}

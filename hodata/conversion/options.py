@@ -27,6 +27,7 @@ class ConvertOptions:
     image_format: str = "source"  # "source" passes the file's bytes through; "jpg"/"png" re-encode
     jpeg_quality: int = 95
     max_side: int | None = None  # downscale images whose longer side exceeds this (K follows)
+    remote_out: str | None = None  # object storage URL: ``out`` is then the local staging folder
 
 
 def check(source: Source, opts: ConvertOptions) -> None:

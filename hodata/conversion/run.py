@@ -64,6 +64,11 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
     options.check(source, opts)
     fp = options.fingerprint(source, preset, opts)
     ownership.prepare(out, fp, opts.resume)
+    url = opts.remote_out
+    if url:
+        from hodata.conversion import remote_out
+
+        remote_out.prepare(url, fp, opts.resume)
     plan_dir = out / PLAN_DIR
 
     runner = None
@@ -81,6 +86,8 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
         if plan is None:
             plan = plan_mod.build(source, preset, cands, runner)
             plan_mod.save(plan_dir, plan, fp)
+        if url:
+            remote_out.upload_plan(out, url)
         timings["plan_s"] = time.time() - t0 - timings["objects_s"]
         if opts.strict and plan.rejects:  # a sequence skipped while planning, a filter-stage reject
             r = plan.rejects[0]
@@ -89,11 +96,19 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
         n_shards = math.ceil(n_rows / opts.shard_size)
         if opts.dry_run:
             finalise.finalise(out, source, preset, opts, plan, n_shards, dry_run=True)
-            return finalise.summary(out, source, preset, plan, n_shards, t0, dry_run=True)
+            if url:
+                remote_out.upload_final(out, url)
+            return finalise.summary(out, source, preset, plan, n_shards, t0, dry_run=True, shown=url)
+
+        def done_shards() -> set[int]:  # a shard is done when its stats file is (in the bucket, for a URL)
+            if url:
+                return remote_out.done_shards(url, opts.name, n_shards)
+            return {i for i in range(n_shards) if (out / stats_name(opts.name, i)).exists()}
 
         k, n_parts = opts.partition
         mine = [i for i in range(n_shards) if i % n_parts == k]
-        todo = [i for i in mine if not (opts.resume and (out / stats_name(opts.name, i)).exists())]
+        finished = done_shards() if opts.resume else set()
+        todo = [i for i in mine if i not in finished]
         # Jobs are made as the pool asks for them: only the shards in flight are in memory.
         jobs = (ShardJob(i, plan.rows(i * opts.shard_size, opts.shard_size), opts) for i in todo)
         total = sum(min(opts.shard_size, n_rows - i * opts.shard_size) for i in todo)
@@ -114,13 +129,18 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
         runner = None
         timings["shards_s"] = time.time() - t_shards
         timings["shard_samples"] = total
-        done = [i for i in range(n_shards) if (out / stats_name(opts.name, i)).exists()]
+        done = done_shards()
         if len(done) < n_shards:
-            return {"complete": False, "shards_done": len(done), "shards": n_shards, "out": str(out),
+            return {"complete": False, "shards_done": len(done), "shards": n_shards, "out": url or str(out),
                     "line": f"{source.name} {preset.name}: partition {k}/{n_parts} done; {len(done)} of {n_shards} "
                             "shards complete — index and manifest are written when all shards are"}
+        if url:
+            remote_out.fetch_stats(out, url, opts.name, n_shards)
         finalise.finalise(out, source, preset, opts, plan, n_shards, dry_run=False)
-        return {**finalise.summary(out, source, preset, plan, n_shards, t0, dry_run=False), "timings": timings}
+        if url:
+            remote_out.upload_final(out, url)
+        return {**finalise.summary(out, source, preset, plan, n_shards, t0, dry_run=False, shown=url),
+                "timings": timings}
     finally:
         if runner is not None:
             runner.terminate()

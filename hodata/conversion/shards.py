@@ -131,4 +131,8 @@ def _write(job: ShardJob, final, tmp) -> dict:
     # Compact JSON: the C encoder (indent would fall back to the slow Python one).
     atomic_write_bytes(opts.out / stats_name(opts.name, job.index),
                        json.dumps(stats, sort_keys=True, separators=(",", ":")).encode())
+    if opts.remote_out:
+        from hodata.conversion import remote_out
+
+        remote_out.upload_shard(opts.out, opts.remote_out, final.name, stats_name(opts.name, job.index))
     return {k: v for k, v in stats.items() if k not in ("rows", "rejects")}

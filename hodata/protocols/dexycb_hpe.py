@@ -60,8 +60,8 @@ def dexycb_ground_truth(split_dir) -> dict[int, np.ndarray]:
     wanted = {r["key"]: r["plan_index"] for r in out.index(["key", "plan_index", "has_hand3d"]).to_pylist()
               if r["has_hand3d"]}
     gt = {}
-    for path, _ in out.shards:
-        for key, fields in iter_tar_samples(path):
+    for shard, _ in out.shards:
+        for key, fields in iter_tar_samples(out.shard_file(shard)):
             if key in wanted:
                 gt[wanted[key]] = npy_load(fields["joints3d.npy"]).astype(np.float64) * 1000.0
     return gt

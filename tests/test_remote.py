@@ -1,0 +1,133 @@
+"""Outputs read from a real HTTP server on 127.0.0.1 (read-only, some requests failing) exactly
+as from the local folder, and the local shard cache."""
+
+import functools
+import http.server
+import shutil
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import run_hodata
+
+pytest.importorskip("aiohttp")  # fsspec's HTTP backend (hodata[http])
+
+
+class _Handler(http.server.SimpleHTTPRequestHandler):
+    fail_first: set = set()   # paths whose first GET answers 503
+    seen: set = set()
+
+    def log_message(self, *a):
+        pass
+
+    def do_GET(self):
+        if self.path in self.fail_first and self.path not in self.seen:
+            self.seen.add(self.path)
+            self.send_error(503, "try again")
+            return
+        super().do_GET()
+
+
+@pytest.fixture()
+def server(tmp_path):
+    """(root folder served, base URL); stops at the end of the test."""
+    root = tmp_path / "www"
+    root.mkdir()
+    handler = functools.partial(_Handler, directory=str(root))
+    _Handler.fail_first, _Handler.seen = set(), set()
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    t = threading.Thread(target=httpd.serve_forever, daemon=True)
+    t.start()
+    yield root, f"http://127.0.0.1:{httpd.server_address[1]}"
+    httpd.shutdown()
+    httpd.server_close()
+
+
+@pytest.fixture(scope="module")
+def s0_val(dex_tree, tmp_path_factory):
+    out = tmp_path_factory.mktemp("remote") / "s0-val"
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", out,
+               "--shard-size", "40", "--no-progress", check=0)
+    return out
+
+
+def _served(s0_val, server):
+    root, base = server
+    shutil.copytree(s0_val, root / "s0-val")
+    return root / "s0-val", f"{base}/s0-val"
+
+
+def test_eval_and_train_streams_over_http_equal_the_local_ones(s0_val, server, tmp_path):
+    pytest.importorskip("torch")
+    from hodata.stream import LoaderConfig, make_loader
+
+    _, url = _served(s0_val, server)
+    cache = tmp_path / "cache"
+    for mode, extra in (("eval", {}), ("train", {"epoch_batches": 3, "shuffle_buffer": 8})):
+        base = dict(mode=mode, batch_size=8, num_workers=0, crop_size=64, object_points=16, **extra)
+        local = list(make_loader(LoaderConfig(dirs=[s0_val], **base)))
+        remote_batches = list(make_loader(LoaderConfig(dirs=[url], cache_dir=str(cache), **base)))
+        assert [b["key"] for b in remote_batches] == [b["key"] for b in local]
+        for a, b in zip(local, remote_batches):
+            assert np.array_equal(a["image"].numpy(), b["image"].numpy())
+            assert np.array_equal(a["joints3d"].numpy(), b["joints3d"].numpy())
+    assert any(cache.iterdir())  # shards came through the cache
+
+
+def test_verify_and_stats_over_http_with_failing_requests(s0_val, server, tmp_path):
+    from hodata import remote
+    from hodata.verify import verify
+
+    served, url = _served(s0_val, server)
+    shards = sorted(p.name for p in served.glob("*.tar"))
+    _Handler.fail_first = {f"/s0-val/{n}" for n in shards} | {"/s0-val/manifest.json"}
+    before = remote.Stats.retries
+    rep = verify(url)
+    assert rep.ok, rep.lines()
+    assert rep.samples == len(__import__("pyarrow.parquet").parquet.read_table(s0_val / "index.parquet"))
+    assert remote.Stats.retries - before >= len(shards)  # every first request failed, every retry worked
+    p = run_hodata("stats", url, "--out", tmp_path / "report", check=0)
+    assert "samples" in p.stdout and (tmp_path / "report" / "report.html").is_file()
+    # a shard that is gone: reported like a missing local shard, nothing hangs
+    (served / shards[0]).unlink()
+    rep = verify(url)
+    assert not rep.ok and any(f"{shards[0]}: missing" in line for line in rep.problems)
+
+
+def test_a_permanently_missing_shard_is_skipped_in_training(s0_val, server, tmp_path):
+    pytest.importorskip("torch")
+    from hodata.stream import LoaderConfig, make_loader
+
+    served, url = _served(s0_val, server)
+    gone = sorted(served.glob("*.tar"))[0]
+    gone.unlink()
+    loader = make_loader(LoaderConfig(dirs=[url], batch_size=4, num_workers=0, epoch_batches=6, shuffle_buffer=4,
+                                      crop_size=64, object_points=16, cache_dir=str(tmp_path / "c")))
+    batches = list(loader)
+    assert len(batches) == 6 and loader.bad_samples > 0
+    assert not any(k for b in batches for k in b["key"] if k in {"x"})
+
+
+def test_cache_fills_atomically_and_evicts_least_recently_used(server, tmp_path):
+    import os
+    import time
+
+    from hodata.remote import ShardCache
+
+    root, base = server
+    for i in range(4):
+        (root / f"f{i}.bin").write_bytes(bytes([i]) * 1000)
+    cache = ShardCache(tmp_path / "c", max_bytes=2500)
+    f0, f1 = cache.fetch(f"{base}/f0.bin"), cache.fetch(f"{base}/f1.bin")
+    assert f0.read_bytes() == bytes([0]) * 1000
+    now = time.time()
+    os.utime(f0, (now - 20, now - 20))
+    os.utime(f1, (now - 10, now - 10))
+    assert cache.fetch(f"{base}/f0.bin") == f0  # a hit: no download, and f0 is now the most recent
+    f2 = cache.fetch(f"{base}/f2.bin")  # 3,000 bytes > 2,500: the least recently used (f1) goes
+    assert f0.is_file() and f2.is_file() and not f1.exists()
+    assert not any("tmp" in p.name for p in (tmp_path / "c").iterdir())
+    # a new version of a file (another sha256) is another cache entry, never the stale one
+    assert cache.fetch(f"{base}/f3.bin", "v2") != cache.fetch(f"{base}/f3.bin")
