@@ -114,6 +114,8 @@ class Output:
                 raise UsageError(f"{d}: no samples")
         if remote.is_url(d) and cache is None:
             cache = remote.ShardCache()
+        elif cache is False:  # stream remote shards sequentially (train mode), keep nothing on disk
+            cache = None
         return cls(d, m, cache=cache)
 
     @property
@@ -139,6 +141,16 @@ class Output:
             self._local[name] = dest
         return self._local[name]
 
+    def shard_source(self, shard):
+        """What ``tario.iter_tar_samples`` reads for a shard: its local file, or — for a remote
+        output without a cache — a function opening a sequential stream of it."""
+        if self.is_remote and self.cache is None:
+            from hodata import remote
+
+            url = remote.join(self.dir, str(shard).rstrip("/").rsplit("/", 1)[-1])
+            return lambda: remote.open_stream(url)
+        return self.shard_file(shard)
+
     def shard_file(self, shard) -> Path:
         """The local file of a shard (a name, or an entry of ``shards``): a remote shard is
         fetched through the cache, under a name that includes its sha256, so a re-converted
@@ -146,6 +158,10 @@ class Output:
         name = str(shard).rstrip("/").rsplit("/", 1)[-1]
         if not self.is_remote:
             return self.dir / name
+        if self.cache is None:
+            from hodata import remote
+
+            self.cache = remote.ShardCache()  # random access needs a local copy
         known = self._local.get(("shard", name))
         if known is not None and known.is_file():  # fetched by this process and not evicted since
             return known

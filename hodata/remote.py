@@ -104,6 +104,13 @@ def read_bytes(url: str) -> bytes:
     return _retrying(f"reading {url}", get)
 
 
+def open_stream(url: str, block_size: int = 1 << 22):
+    """A sequential binary stream of ``url`` (opening is retried; a failure while reading ends
+    the stream with the error, as a damaged file would)."""
+    fs = _filesystem(url)
+    return _retrying(f"opening {url}", lambda: fs.open(url, "rb", block_size=block_size))
+
+
 def exists(url: str) -> bool:
     fs = _filesystem(url)
     return bool(_retrying(f"checking {url}", lambda: fs.exists(url)))

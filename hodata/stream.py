@@ -72,8 +72,9 @@ class LoaderConfig:
     world_size: int | None = None
     pin_memory: bool = False            # page-locked batches, for non-blocking copies to a GPU
     reduced_decode: bool = True         # JPEG decoded at 1/2, 1/4 or 1/8 when the crop shrinks it that much
-    cache_dir: str | None = None        # remote outputs: local shard cache (default: the user's cache folder)
-    cache_bytes: int | None = None      # its size limit (default $HODATA_CACHE_BYTES or 50 GB), LRU eviction
+    cache_dir: str | None = None        # remote outputs: local shard cache (default: the user's cache folder);
+    cache_bytes: int | None = None      # its limit (default $HODATA_CACHE_BYTES or 50 GB, LRU); "off" / 0 in train
+                                        # mode: shards streamed sequentially, nothing kept on disk
 
 
 # --- outputs ------------------------------------------------------------------------
@@ -133,7 +134,7 @@ def _tar_samples(output: Output, shard, counter: list):
     from hodata.tario import iter_tar_samples
 
     try:
-        yield from iter_tar_samples(output.shard_file(shard))
+        yield from iter_tar_samples(output.shard_source(shard))
     except Exception as e:  # noqa: BLE001 - tarfile.ReadError, OSError, duplicate members, network
         _bad(counter, f"rest of shard {shard}", e)
 
@@ -247,7 +248,9 @@ class StreamLoader:
         self.cfg = cfg
         cache = None
         if any(remote.is_url(str(d)) for d in cfg.dirs):
-            cache = remote.ShardCache(cfg.cache_dir, cfg.cache_bytes)
+            streaming = cfg.mode == "train" and (cfg.cache_dir == "off" or cfg.cache_bytes == 0)
+            cache = False if streaming else remote.ShardCache(None if cfg.cache_dir == "off" else cfg.cache_dir,
+                                                              cfg.cache_bytes)
         self.outputs = [open_output(d, cache) for d in cfg.dirs]
         check_one_release(self.outputs)
         self.rank, self.world = _rank_world(cfg)

@@ -185,8 +185,10 @@ def read_members(path: Path, members: dict[str, tuple[int, int]]) -> dict[str, b
     return out
 
 
-def iter_tar_samples(path: Path):
+def iter_tar_samples(path):
     """Yield (key, {field: bytes}) in tar order, grouping members by key (WebDataset's rule).
+    ``path``: a file, or a function returning a new binary stream of it (a remote shard read
+    sequentially).
 
     hodata's own ustar shards are read by the fast reader; other tars (PAX, GNU headers) by
     ``tarfile``. Raises SampleError for a duplicate member, TarFormatError / tarfile errors for
@@ -203,13 +205,17 @@ def iter_tar_samples(path: Path):
                 yield item
 
 
-def _fast_members(path: Path):
-    with open(path, "rb", buffering=1 << 20) as f:
+def _open(path):
+    return path() if callable(path) else open(path, "rb", buffering=1 << 20)
+
+
+def _fast_members(path):
+    with _open(path) as f:
         yield from iter_members(f)
 
 
-def _tarfile_members(path: Path):
-    with tarfile.open(path, "r|") as tf:
+def _tarfile_members(path):
+    with _open(path) as f, tarfile.open(fileobj=f, mode="r|") as tf:
         for m in tf:
             if m.isfile():
                 yield m.name, tf.extractfile(m).read()
