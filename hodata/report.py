@@ -21,13 +21,29 @@ from hodata.errors import UsageError
 
 # Categorical columns with at most this many values get a bar plot (all go into stats.json).
 MAX_BAR_CATEGORIES = 60
-HISTOGRAMS = {  # name: (column or derived, unit, bin edges)
-    "hand_obj_dist_mm": ("hand–object minimum distance (joints to object vertices)", "mm", np.linspace(0, 100, 51)),
-    "wrist_z": ("hand depth (z of the wrist)", "m", np.linspace(0, 2.0, 41)),
+HISTOGRAMS = {  # name: (caption, unit, bin edges); values outside the edges are counted, not clipped
+    "hand_obj_dist_mm": ("Hand–object minimum distance (21 joints to the posed object vertices)", "mm",
+                         np.linspace(0, 100, 51)),
+    "wrist_z": ("Hand depth (z of the wrist in the camera frame)", "m", np.linspace(0, 2.0, 41)),
     "hand_box_px": ("2D hand box size (longer side)", "px", np.linspace(0, 800, 41)),
-    "joints_in_image": ("joints inside the image", "joints", np.arange(-0.5, 22, 1.0)),
-    "image_kb": ("image bytes per sample", "kB", None),
+    "joints_in_image": ("Joints inside the image", "joints", np.arange(-0.5, 22, 1.0)),
+    "hand_azimuth_deg": ("Viewpoint: hand direction azimuth (wrist → middle MCP; 0 = away from the camera)", "°",
+                         np.linspace(-180, 180, 37)),
+    "hand_elevation_deg": ("Viewpoint: hand direction elevation (+90 = up in the image)", "°",
+                           np.linspace(-90, 90, 37)),
+    "palm_view_deg": ("Viewpoint: palm normal to camera angle (0 = palm faces the camera)", "°",
+                      np.linspace(0, 180, 37)),
+    "finger_flexion_deg": ("Articulation: finger flexion (MCP + PIP + DIP bend, mean over fingers)", "°",
+                           np.linspace(0, 270, 55)),
+    "image_kb": ("Image bytes per sample", "kB", None),
 }
+# Plotted only for outputs whose index has them (ObMan's GraspIt metrics).
+OPTIONAL_HISTOGRAMS = {
+    "grasp_quality": ("Grasp quality (GraspIt)", "", None),
+    "grasp_epsilon": ("Grasp epsilon quality (GraspIt)", "", None),
+    "grasp_volume": ("Grasp volume quality (GraspIt)", "", None),
+}
+WRIST_GRID = 20  # cells per side of the wrist-position heatmap
 
 
 def _load(out: Path) -> tuple[dict, dict]:
@@ -47,13 +63,21 @@ def _counts(values) -> dict[str, int]:
 
 
 def _hist(values, edges) -> dict:
+    """Counts in the bins; values outside the edges are counted as ``below`` / ``above`` (never
+    folded into the end bins) and missing values (null, NaN) as ``missing``."""
+    values = list(values)
     a = np.asarray([v for v in values if v is not None], dtype=np.float64)
     a = a[np.isfinite(a)]
     if edges is None:
+        lo = min(0.0, float(a.min())) if len(a) else 0.0
         hi = float(a.max()) if len(a) else 1.0
-        edges = np.linspace(0, hi * 1.0001 + 1e-9, 41)
-    counts, _ = np.histogram(np.clip(a, edges[0], edges[-1]), bins=edges)
+        edges = np.linspace(lo, hi + 1e-9 + 1e-4 * abs(hi - lo), 41)
+    edges = np.asarray(edges, np.float64)
+    inside = a[(a >= edges[0]) & (a <= edges[-1])]
+    counts, _ = np.histogram(inside, bins=edges)
     return {"edges": [float(e) for e in edges], "counts": [int(c) for c in counts], "n": int(len(a)),
+            "missing": len(values) - int(len(a)), "below": int((a < edges[0]).sum()),
+            "above": int((a > edges[-1]).sum()),
             "mean": float(a.mean()) if len(a) else None, "median": float(np.median(a)) if len(a) else None,
             "min": float(a.min()) if len(a) else None, "max": float(a.max()) if len(a) else None}
 
@@ -82,8 +106,23 @@ def output_stats(out: Path) -> dict:
         "joints_in_image": [v if has else None for v, has in zip(cols.get("joints_in_image", []),
                                                                   cols.get("has_hand2d", []))],
         "image_kb": [None if b is None else b / 1000.0 for b in cols.get("image_bytes", [])],
+        **{k: cols.get(k, []) for k in ("hand_azimuth_deg", "hand_elevation_deg", "palm_view_deg",
+                                        "finger_flexion_deg")},
     }
     hists = {k: _hist(v, HISTOGRAMS[k][2]) for k, v in derived.items()}
+    hists.update({k: _hist(cols[k], edges) for k, (_, _, edges) in OPTIONAL_HISTOGRAMS.items() if k in cols})
+    labels = manifest.get("id_labels", {})
+    counts = {c: {labels.get(c, {}).get(k, k): v for k, v in vals.items()} for c, vals in counts.items()}
+    uv = [(u, v) for u, v in zip(cols.get("wrist_u", []), cols.get("wrist_v", [])) if u is not None and v is not None]
+    grid = np.histogram2d([v for _, v in uv], [u for u, _ in uv], bins=WRIST_GRID, range=[[0, 1], [0, 1]])[0] \
+        if uv else np.zeros((WRIST_GRID, WRIST_GRID))
+    contact = [f["params"]["contact_mm"] for f in manifest.get("filters", [])
+               if isinstance(f.get("params"), dict) and "contact_mm" in f["params"]]
+    notes = list(manifest.get("warnings", []))
+    official = manifest.get("official_size")
+    if official and n != official:
+        notes.insert(0, f"{n:,} samples, the official split has {official:,} ({n - official:+,}): "
+                        "statistics of a partial tree")
     shards = manifest.get("shards", [])
     total_bytes = sum(s["bytes"] for s in shards)
     return {
@@ -91,7 +130,10 @@ def output_stats(out: Path) -> dict:
         "dataset_version": manifest.get("dataset_version"),
         "preset": manifest.get("preset"), "official_size": manifest.get("official_size"),
         "samples": n, "counts_summary": manifest.get("counts", {}), "funnel": manifest.get("filters", []),
-        "counts": counts, "flags": flags, "histograms": hists,
+        "counts": counts, "flags": flags, "histograms": hists, "notes": notes,
+        "wrist_uv": {"grid": grid.astype(int).tolist(), "n": len(uv), "outside": sum(
+            1 for u, v in uv if not (0 <= u <= 1 and 0 <= v <= 1))},
+        "contact_mm": contact[0] if contact else None,
         "shards": {"count": len(shards), "samples": [s["samples"] for s in shards],
                    "bytes": [s["bytes"] for s in shards], "total_bytes": total_bytes,
                    "bytes_per_sample": (total_bytes / n) if n else None},
@@ -126,7 +168,25 @@ def _grouped_bars(ax, categories, series: dict[str, list[float]]):
     ax.set_xticks(x)
     ax.set_xticklabels(categories, rotation=60, ha="right", fontsize=7)
     if len(series) > 1:
-        ax.legend(fontsize=7)
+        _legend(ax)
+
+
+def _legend(ax):
+    """The legend beside the axes, never over the data."""
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
+CAPTIONS = {"samples": "Samples per output", "funnel": "Filter funnel: samples after each stage",
+            "validity": "Annotation validity rates", "shards": "Samples and MB per shard",
+            "wrist_uv": "Wrist position in the image (fraction of width / height)"}
+
+
+def caption(name: str) -> str:
+    if name in CAPTIONS:
+        return CAPTIONS[name]
+    if name in HISTOGRAMS or name in OPTIONAL_HISTOGRAMS:
+        return {**HISTOGRAMS, **OPTIONAL_HISTOGRAMS}[name][0]
+    return f"Samples per {name[4:]}" if name.startswith("per_") else name
 
 
 def make_plots(stats: list[dict], out_dir: Path) -> dict[str, Path]:
@@ -160,20 +220,44 @@ def make_plots(stats: list[dict], out_dir: Path) -> dict[str, Path]:
     ax.set_title("annotation validity rates")
     plots["validity"] = _save(fig, out_dir / "validity.png")
 
-    for name, (title, unit, _) in HISTOGRAMS.items():
-        fig, ax = plt.subplots(figsize=(6, 3))
+    optional = [k for k in OPTIONAL_HISTOGRAMS if any(k in st["histograms"] for st in stats)]
+    for name in [*HISTOGRAMS, *optional]:
+        title, unit, _ = {**HISTOGRAMS, **OPTIONAL_HISTOGRAMS}[name]
+        fig, ax = plt.subplots(figsize=(6.5, 3))
+        notes = []
         for s in stats:
-            h = s["histograms"][name]
+            h = s["histograms"].get(name)
+            if h is None:
+                continue
             if h["n"]:
                 e = np.asarray(h["edges"])
                 c = np.asarray(h["counts"], float) / h["n"]
                 ax.step(e[:-1], c, where="post", label=s["label"])
+            extra = [f"{h[k]:,} {w}" for k, w in (("missing", "missing"), ("below", "below the range"),
+                                                    ("above", "above the range")) if h.get(k)]
+            if extra:
+                notes.append(f"{s['label']}: " + ", ".join(extra))
+        if name == "hand_obj_dist_mm":
+            for t in sorted({st["contact_mm"] for st in stats if st.get("contact_mm")}):
+                ax.axvline(t, color="tab:red", linestyle="--", linewidth=1, label=f"--contact-mm {t:g}")
         ax.set_xlabel(unit)
         ax.set_ylabel("fraction of samples")
-        ax.set_title(title)
-        if len(stats) > 1:
-            ax.legend(fontsize=7)
+        ax.set_title(title, fontsize=9)
+        if notes:
+            ax.text(0.99, 0.97, "\n".join(notes), transform=ax.transAxes, ha="right", va="top", fontsize=6,
+                    color="0.3")
+        if len(stats) > 1 or name == "hand_obj_dist_mm":
+            _legend(ax)
         plots[name] = _save(fig, out_dir / f"{name}.png")
+
+    fig, axes = plt.subplots(1, len(stats), figsize=(3.2 * len(stats) + 0.8, 3), squeeze=False)
+    for ax, s in zip(axes[0], stats):
+        im = ax.imshow(np.asarray(s["wrist_uv"]["grid"]), extent=(0, 1, 1, 0), cmap="viridis")
+        ax.set_title(f"{s['label']} (n = {s['wrist_uv']['n']:,})", fontsize=8)
+        ax.set_xlabel("u / width")
+        ax.set_ylabel("v / height")
+        fig.colorbar(im, ax=ax, fraction=0.046, label="samples")
+    plots["wrist_uv"] = _save(fig, out_dir / "wrist_uv.png")
 
     columns = []
     for s in stats:
@@ -217,14 +301,16 @@ def _html(stats: list[dict], plots: dict[str, Path]) -> str:
     imgs = []
     for name, path in plots.items():
         data = base64.b64encode(Path(path).read_bytes()).decode()
-        imgs.append(f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
-                    f"<figcaption>{html.escape(name)}</figcaption></figure>")
+        imgs.append(f'<figure><img alt="{html.escape(caption(name))}" src="data:image/png;base64,{data}">'
+                    f"<figcaption>{html.escape(caption(name))}</figcaption></figure>")
+    notes = [f"<li><b>{html.escape(s['label'])}</b>: {html.escape(n)}</li>" for s in stats for n in s["notes"]]
     return ("<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>hodata statistics</title>"
             "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
             "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}figure{display:inline-block;margin:8px}"
             "img{max-width:620px}</style></head><body>\n<h1>hodata dataset statistics</h1>\n"
             "<table><tr><th>output</th><th>samples</th><th>official size</th><th>rejected</th><th>shards</th>"
             "<th>MB</th><th>kB / sample</th></tr>\n" + "\n".join(rows) + "</table>\n"
+            + ("<h2>Notes</h2><ul class='notes'>" + "".join(notes) + "</ul>\n" if notes else "") +
             "<h2>Filter funnel</h2><ul>" + "".join(funnel) + "</ul>\n<h2>Plots</h2>\n" + "\n".join(imgs) +
             "\n<p>Every number is in stats.json next to this file.</p></body></html>\n")
 

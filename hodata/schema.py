@@ -273,6 +273,10 @@ SUMMARY_COLUMNS = {
     "wrist_x": "float32", "wrist_y": "float32", "wrist_z": "float32",
     "hand_bbox_w": "float32", "hand_bbox_h": "float32",
     "joints_in_image": "int16", "hand_obj_dist_mm": "float32",
+    # where the wrist is in the image (0..1 of width / height) and the pose descriptors of hodata.handpose
+    "wrist_u": "float32", "wrist_v": "float32",
+    "hand_azimuth_deg": "float32", "hand_elevation_deg": "float32", "palm_view_deg": "float32",
+    "finger_flexion_deg": "float32",
 }
 
 
@@ -294,4 +298,14 @@ def summary(s: Sample, objects=None) -> dict:
         "hand_bbox_w": float(box[2] - box[0]), "hand_bbox_h": float(box[3] - box[1]),
         "joints_in_image": int(inside.sum()), "hand_obj_dist_mm": dist,
     }
+    from hodata import handpose
+
+    j3 = a["joints3d"].astype(np.float64)
+    wrist2d = j2[conventions.ROOT_JOINT].astype(np.float64)
+    azimuth, elevation = handpose.hand_direction_deg(j3) if flags["has_hand3d"] else (float("nan"),) * 2
+    row.update(wrist_u=float(wrist2d[0] / s.width) if s.width else float("nan"),
+               wrist_v=float(wrist2d[1] / s.height) if s.height else float("nan"),
+               hand_azimuth_deg=azimuth, hand_elevation_deg=elevation,
+               palm_view_deg=handpose.palm_view_deg(j3, s.side) if flags["has_hand3d"] else float("nan"),
+               finger_flexion_deg=handpose.finger_flexion_deg(j3) if flags["has_hand3d"] else float("nan"))
     return row

@@ -1,5 +1,6 @@
 """Statistics report, inspect pictures and data cards."""
 
+import html as html_mod
 import json
 from collections import Counter
 
@@ -11,6 +12,7 @@ import pytest
 from helpers import run_hodata
 from helpers import npy, tar_samples
 from hodata import cards
+from hodata.report import caption
 from hodata.sources import SOURCES
 
 
@@ -32,8 +34,12 @@ def test_stats_numbers_equal_independent_counts(outputs, tmp_path):
         t = pq.read_table(outputs / o["preset"] / "index.parquet").to_pydict()
         n = len(t["key"])
         assert o["samples"] == n
-        for col in ("subject", "serial", "object_id", "side", "sequence"):
+        for col in ("subject", "object_id", "side", "sequence"):
             assert o["counts"][col] == dict(Counter(t[col])), col
+        # cameras are shown by the toolkit's index, with the serial
+        serials = ("836212060125", "839512060362", "840412060917", "841412060263",
+                   "932122060857", "932122060861", "932122061900", "932122062010")
+        assert o["counts"]["serial"] == {f"camera {serials.index(k)} ({k})": v for k, v in Counter(t["serial"]).items()}
         assert o["flags"]["has_obj_pose"] == pytest.approx(sum(t["has_obj_pose"]) / n)
         d = np.array([x for x in t["hand_obj_dist_mm"] if x is not None and np.isfinite(x)])
         h = o["histograms"]["hand_obj_dist_mm"]
@@ -41,16 +47,29 @@ def test_stats_numbers_equal_independent_counts(outputs, tmp_path):
         assert h["median"] == pytest.approx(float(np.median(d)), rel=1e-6)
         edges = np.array(h["edges"])
         assert h["counts"][0] == int(((d >= edges[0]) & (d < edges[1])).sum())
+        # nothing beyond the range is folded into the last bin; missing values are counted
+        inside = ((d >= edges[0]) & (d <= edges[-1])).sum()
+        assert sum(h["counts"]) == inside and h["above"] == int((d > edges[-1]).sum())
+        assert h["missing"] == n - len(d)
+        uv = [(u, v) for u, v in zip(t["wrist_u"], t["wrist_v"]) if u is not None]
+        assert o["wrist_uv"]["n"] == len(uv) and sum(map(sum, o["wrist_uv"]["grid"])) == sum(
+            1 for u, v in uv if 0 <= u <= 1 and 0 <= v <= 1)
+        flex = [x for x in t["finger_flexion_deg"] if x is not None]
+        assert o["histograms"]["finger_flexion_deg"]["n"] == len(flex) > 0
+        # a partial tree is flagged against the official size
+        official = json.loads((outputs / o["preset"] / "manifest.json").read_text())["official_size"]
+        assert any("official split has" in note for note in o["notes"]) == bool(official)
         m = json.loads((outputs / o["preset"] / "manifest.json").read_text())
         assert o["shards"]["bytes"] == [s["bytes"] for s in m["shards"]]
         assert [f["count"] for f in o["funnel"]] == [f["count"] for f in m["filters"]]
     minus = doc["outputs"][1]
     assert max(minus["histograms"]["hand_obj_dist_mm"]["max"], 0) <= 10.0  # the filter holds
+    assert minus["contact_mm"] == 10.0 and doc["outputs"][0]["contact_mm"] is None
     html = (rep / "report.html").read_text()
     for name, file in doc["plots"].items():
         img = cv2.imread(str(rep / file))
         assert img is not None and img.shape[0] > 50, file
-        assert f'alt="{name}"' in html
+        assert f'alt="{html_mod.escape(caption(name))}"' in html
     assert html.count("data:image/png;base64,") == len(doc["plots"]) >= 10
     assert "src=\"http" not in html  # self-contained
 

@@ -351,4 +351,6 @@ class DexYCB(Source):
 
     def manifest_extra(self, preset: Preset) -> dict:
         return {"mano_betas": "per subject from calibration/mano_<mano_calib>/mano.yml",
-                "depth_units": "uint16 millimetres (aligned to colour)" }
+                "depth_units": "uint16 millimetres (aligned to colour)",
+                # the toolkit's camera indices (S2 holds out cameras 6 and 7), for reports
+                "id_labels": {"serial": {serial: f"camera {i} ({serial})" for i, serial in enumerate(SERIALS)}}}
