@@ -55,6 +55,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3, help="runs of each; the median is reported")
     a = ap.parse_args()
     from hodata.conversion import ConvertOptions, convert
+    from hodata.output import MANIFEST
     from hodata.sources.dexycb import DexYCB
     from hodata.synthetic import dexycb
 
@@ -63,7 +64,7 @@ def main() -> int:
     if not (tree / "calibration").exists():
         dexycb.generate(tree, subjects=(0,), frames_per_sequence=a.frames, with_depth=False, seed=0)
     out = work / "www" / "s0-train"
-    if not (out / "manifest.json").exists():
+    if not (out / MANIFEST).exists():
         convert(DexYCB(tree), "s0-train", ConvertOptions(out=out, name="dexycb-s0-train", workers=2, shard_size=200,
                                                          progress=False))
     httpd, base = _serve(work / "www")
