@@ -284,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--out", required=True, type=Path, help="picture file (.png)")
     ins.set_defaults(func=cmd_inspect)
     cd = sub.add_parser("card", help="write the dataset card with this output's generated counts block")
-    cd.add_argument("dir", type=Path)
+    cd.add_argument("dir", type=location)
     cd.add_argument("--template", type=Path, help="card template (default: data_cards/<dataset>.md)")
     cd.add_argument("--out", type=Path, help="destination (default: DIR/README.md)")
     cd.set_defaults(func=cmd_card)

@@ -97,6 +97,10 @@ def test_verify_and_stats_over_http_with_failing_requests(s0_val, server, tmp_pa
     assert remote.Stats.retries - before >= len(shards)  # every first request failed, every retry worked
     p = run_hodata("stats", url, "--out", tmp_path / "report", check=0)
     assert "samples" in p.stdout and (tmp_path / "report" / "report.html").is_file()
+    run_hodata("inspect", url, "--index", "0", "--out", tmp_path / "one.png", check=0)
+    assert (tmp_path / "one.png").stat().st_size > 1000
+    p = run_hodata("eval", "dexycb", "--split-dir", url, "--results", tmp_path / "none.txt", "--out", tmp_path / "e")
+    assert p.returncode == 2 and "none.txt" in p.stderr  # the split was read over HTTP; the results file is missing
     # a shard that is gone: reported like a missing local shard, nothing hangs
     (served / shards[0]).unlink()
     rep = verify(url)

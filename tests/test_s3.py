@@ -80,6 +80,10 @@ def test_conversion_to_s3_equals_the_local_one_and_reads_back(s3, dex_tree, loca
     assert not list((tmp_path / "st").glob("*.tar"))  # shards leave the staging folder once uploaded
     p = run_hodata("verify", "s3://bucket/a", check=0)
     assert p.stdout.startswith("OK s3://bucket/a")
+    s3.rm("bucket/a/README.md")
+    run_hodata("card", "s3://bucket/a", check=0)  # written beside the shards
+    s3.invalidate_cache()
+    assert b"config_name: default" in s3.cat_file("bucket/a/README.md") and s3.exists("bucket/a/croissant.json")
     pytest.importorskip("torch")
     from hodata.stream import LoaderConfig, make_loader
 
