@@ -34,6 +34,9 @@ CITATIONS = {
     "fhb": "Garcia-Hernando et al., First-Person Hand Action Benchmark with RGB-D Videos and 3D Hand Pose "
            "Annotations, CVPR 2018",
 }
+# The year each source dataset was published (its paper's conference), not the conversion's date:
+# converting again must give the same description.
+PUBLISHED = {"dexycb": "2021", "ho3d": "2020", "obman": "2019", "fhb": "2018"}
 LICENCE_URLS = {"dexycb": "https://dex-ycb.github.io/", "ho3d": "https://github.com/shreyashampali/ho3d",
                 "obman": "https://www.di.ens.fr/willow/research/obman/data/",
                 "fhb": "https://guiggh.github.io/publications/first-person-hands/"}
@@ -56,6 +59,22 @@ def describe(out_dir) -> dict:
         p = o.file(fname)
         files.append({"@type": "cr:FileObject", "@id": fname, "name": fname, "contentUrl": fname,
                       "encodingFormat": fmt, "contentSize": f"{p.stat().st_size} B", "sha256": sha256_file(p)})
+    # What the tars hold, member by member (one FileSet per kind of member, inside every shard).
+    shards = [{"@id": s["name"]} for s in m["shards"]]
+    index = pq.read_table(o.file(INDEX), columns=["image_format"]) if "image_format" in pq.read_schema(
+        o.file(INDEX)).names else None
+    formats = sorted(set(index.column("image_format").to_pylist())) if index is not None else ["jpg", "png"]
+    members = [(f"images-{fmt}" if len(formats) > 1 else "images", f"*.rgb.{fmt}",
+                "image/jpeg" if fmt == "jpg" else "image/png",
+                "the sample's colour image (source bytes, or re-encoded as the manifest's images say)")
+               for fmt in formats]
+    members += [("meta", "*.meta.json", "application/json", "identifiers, side, object, image size, flags"),
+               ("arrays", "*.npy", "application/x-npy", "float32 arrays of the schema (NaN = missing)")]
+    if m.get("extras"):
+        members.append(("extras", "*.png", "image/png", "optional extras: " + ", ".join(m["extras"])))
+    if shards:
+        files += [{"@type": "cr:FileSet", "@id": f"shard-{k}", "name": f"shard-{k}", "description": d,
+                   "containedIn": shards, "encodingFormat": fmt, "includes": pat} for k, pat, fmt, d in members]
     arrow = pq.read_schema(o.file(INDEX))
     fields = []
     for col in arrow.names:
@@ -69,9 +88,10 @@ def describe(out_dir) -> dict:
         "description": f"{m.get('preset_description', '')} — converted by hodata {__version__} "
                        f"(schema v{schema.SCHEMA_VERSION}); local use only: {m.get('licence', '')}",
         "license": LICENCE_URLS.get(m["dataset"], "https://example.invalid/see-manifest"),
-        "url": o.dir if o.is_remote else f"file://{Path(o.dir).resolve()}", "version": __version__, "citeAs": CITATIONS.get(m["dataset"], ""),
+        "url": o.dir if o.is_remote else f"file://{Path(o.dir).resolve()}", "version": __version__,
+        "citeAs": CITATIONS.get(m["dataset"], ""),
         "creator": {"@type": "sc:Organization", "name": "hodata (conversion of the original dataset)"},
-        "datePublished": "2026-01-01", "keywords": ["hand-object", "3D hand pose", "webdataset", m["dataset"]],
+        "datePublished": PUBLISHED.get(m["dataset"], ""), "keywords": ["hand-object", "3D hand pose", "webdataset", m["dataset"]],
         "distribution": files,
         "recordSet": [{"@type": "cr:RecordSet", "@id": "samples", "name": "samples",
                        "description": "one record per sample of index.parquet (in shard order)",

@@ -268,7 +268,8 @@ def decode(fields: dict[str, bytes]) -> Sample:
 
 # Scalars every converter puts into index.parquet (dataset-agnostic; statistics read them).
 SUMMARY_COLUMNS = {
-    "side": "string", "object_id": "string", "width": "int32", "height": "int32", "image_bytes": "int64",
+    "side": "string", "object_id": "string", "width": "int32", "height": "int32", "image_format": "string",
+    "image_bytes": "int64",
     **{f: "bool" for f in FLAGS},
     "wrist_x": "float32", "wrist_y": "float32", "wrist_z": "float32",
     "hand_bbox_w": "float32", "hand_bbox_h": "float32",
@@ -293,7 +294,7 @@ def summary(s: Sample, objects=None) -> dict:
         dist = 1000.0 * objects.min_distance(s.object_id, a["obj_pose"], a["joints3d"])
     row = {
         "side": s.side, "object_id": s.object_id, "width": s.width, "height": s.height,
-        "image_bytes": len(s.image), **flags,
+        "image_format": s.image_format, "image_bytes": len(s.image), **flags,
         "wrist_x": float(root[0]), "wrist_y": float(root[1]), "wrist_z": float(root[2]),
         "hand_bbox_w": float(box[2] - box[0]), "hand_bbox_h": float(box[3] - box[1]),
         "joints_in_image": int(inside.sum()), "hand_obj_dist_mm": dist,

@@ -1,6 +1,6 @@
 """``hodata inspect``: draw a converted sample — the image, the projected 21-joint skeleton, the
-projected object surface points and the hand crop box — the visual check of a converter's
-conventions (a wrong frame or joint order is obvious at a glance)."""
+projected object surface points and the hand crop box, with a legend strip below — the visual
+check of a converter's conventions (a wrong frame or joint order is obvious at a glance)."""
 
 from __future__ import annotations
 
@@ -62,8 +62,41 @@ def draw(sample: schema.Sample, objects=None) -> np.ndarray:
         for q in p:
             cv2.circle(img, tuple(q), JOINT_RADIUS, JOINT_COLOUR, -1)
     label = f"{sample.key}  {sample.side}  {sample.object_id}"
-    cv2.putText(img, label[:90], (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    scale = max(0.45, w / 1100)
+    while scale > 0.3 and cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > w - 12:
+        scale -= 0.02  # the whole key, as large as the width allows
+    (tw, th), _ = cv2.getTextSize(label[:90], cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(img, (0, 0), (min(w, tw + 12), th + 12), (0, 0, 0), -1)  # readable on any background
+    cv2.putText(img, label[:90], (6, th + 5), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
     return img
+
+
+def legend(width: int) -> np.ndarray:
+    """A strip (BGR, ``width`` wide) saying what the overlay colours mean, for below the picture;
+    entries wrap onto as many lines as the width needs."""
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, max(0.42, width / 1500)
+    entries = [(JOINT_COLOUR, "joints (3D projected with K, else 2D)"),
+               *[(c, f"{name} bones") for c, name in zip(FINGER_COLOURS, ("thumb", "index", "middle", "ring",
+                                                                             "little"))],
+               (OBJECT_COLOUR, "object surface points"), (CROP_COLOUR, "hand crop box")]
+    text_h = cv2.getTextSize("Ag", font, scale, 1)[0][1]
+    line_h = text_h + 12
+    rows, row, x = [], [], 8
+    for colour, text in entries:
+        need = 18 + cv2.getTextSize(text, font, scale, 1)[0][0] + 16
+        if row and x + need > width:
+            rows.append(row)
+            row, x = [], 8
+        row.append((x, colour, text))
+        x += need
+    rows.append(row)
+    strip = np.full((line_h * len(rows) + 6, width, 3), 32, np.uint8)
+    for r, row in enumerate(rows):
+        y = 3 + r * line_h + line_h // 2
+        for x, colour, text in row:
+            cv2.rectangle(strip, (x, y - text_h // 2 - 1), (x + 12, y + text_h // 2 + 1), colour, -1)
+            cv2.putText(strip, text, (x + 18, y + text_h // 2), font, scale, (235, 235, 235), 1, cv2.LINE_AA)
+    return strip
 
 
 def inspect(out, dest, key=None, index=None, grid: int | None = None, seed: int = 0, tile_width: int = 320) -> Path:
@@ -97,6 +130,7 @@ def inspect(out, dest, key=None, index=None, grid: int | None = None, seed: int 
             picture = draw(read_sample(out, key=key, index=index), objs)
         except SampleError as e:
             raise UsageError(f"{key or index}: cannot be drawn ({e})") from None
+    picture = np.vstack([picture, legend(picture.shape[1])])
     dest.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(dest), picture):
         raise UsageError(f"--out {dest}: cannot write an image there (use .png or .jpg)")

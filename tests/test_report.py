@@ -81,7 +81,10 @@ def test_inspect_draws_joints_where_the_projection_says(outputs, tmp_path):
     pic = tmp_path / "one.png"
     run_hodata("inspect", out, "--index", i, "--out", pic, check=0)
     img = cv2.imread(str(pic))
-    assert img.shape == (480, 640, 3)
+    from hodata.visualize import legend
+
+    assert img.shape == (480 + legend(640).shape[0], 640, 3)  # the image, then the legend strip
+    img = img[:480]
     samples = [s for tar in sorted(out.glob("*.tar")) for s in tar_samples(tar)]
     key, f = samples[i]
     assert key == index[i]["key"]
@@ -110,6 +113,11 @@ def test_cards_parse_and_agree_with_the_presets():
         for preset, size in sizes.items():
             assert size == cls.PRESETS[preset].official_size, (name, preset)
         assert cards.BEGIN in body and cards.END in body
+        for release, presets in cls.preset_tables().items():  # a release's own card (HO-3D v3)
+            card = cards.cards_dir() / f"{name}_{release}.md"
+            if release and card.is_file():
+                sizes = cards.preset_sizes(cards.parse_card(card.read_text())[1])
+                assert sizes == {k: p.official_size for k, p in presets.items()}, (name, release)
 
 
 def test_card_fills_the_counts_block(outputs, tmp_path):
@@ -130,5 +138,9 @@ def test_croissant_description_validates(outputs, tmp_path):
     m = json.loads((outputs / "minus-val" / "manifest.json").read_text())
     shards = {f["name"]: f["sha256"] for f in doc["distribution"] if f["encodingFormat"] == "application/x-tar"}
     assert shards == {s["name"]: s["sha256"] for s in m["shards"]}
+    sets = {f["@id"]: f for f in doc["distribution"] if f["@type"] == "cr:FileSet"}
+    assert {"shard-images", "shard-meta", "shard-arrays"} <= set(sets)
+    assert all({c["@id"] for c in f["containedIn"]} == set(shards) for f in sets.values())
+    assert sets["shard-images"]["encodingFormat"] == "image/jpeg" and doc["datePublished"] == "2021"
     ds = mlc.Dataset(jsonld=str(tmp_path / "croissant.json"))  # raises ValidationError when invalid
     assert ds.metadata.name == doc["name"]
