@@ -88,7 +88,10 @@ def describe(out_dir) -> dict:
         "description": f"{m.get('preset_description', '')} — converted by hodata {__version__} "
                        f"(schema v{schema.SCHEMA_VERSION}); local use only: {m.get('licence', '')}",
         "license": LICENCE_URLS.get(m["dataset"], "https://example.invalid/see-manifest"),
-        "url": o.dir if o.is_remote else f"file://{Path(o.dir).resolve()}", "version": __version__,
+        # where the output lives when it is shared storage; else the source dataset's page (never a
+        # path of this machine, which would be wrong on any other)
+        "url": o.dir if o.is_remote else LICENCE_URLS.get(m["dataset"], "https://example.invalid/see-manifest"),
+        "version": __version__,
         "citeAs": CITATIONS.get(m["dataset"], ""),
         "creator": {"@type": "sc:Organization", "name": "hodata (conversion of the original dataset)"},
         "datePublished": PUBLISHED.get(m["dataset"], ""), "keywords": ["hand-object", "3D hand pose", "webdataset", m["dataset"]],
