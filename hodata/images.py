@@ -96,8 +96,51 @@ def check_decodes(data: bytes) -> None:
     decode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8)
 
 
+try:  # libjpeg-turbo without OpenCV's overhead: the same pixels, 1.3-2.3x faster (benchmarks/bench_loader.py)
+    import simplejpeg
+except ImportError:  # pragma: no cover - a dependency; OpenCV decodes everything without it
+    simplejpeg = None
+
+# OpenCV read flag -> (DCT scale denominator, simplejpeg colour space) for the JPEG fast path.
+_JPEG_FLAGS = {
+    cv2.IMREAD_COLOR: (1, "BGR"), cv2.IMREAD_REDUCED_COLOR_2: (2, "BGR"), cv2.IMREAD_REDUCED_COLOR_4: (4, "BGR"),
+    cv2.IMREAD_REDUCED_COLOR_8: (8, "BGR"), cv2.IMREAD_GRAYSCALE: (1, "GRAY"),
+    cv2.IMREAD_REDUCED_GRAYSCALE_2: (2, "GRAY"), cv2.IMREAD_REDUCED_GRAYSCALE_4: (4, "GRAY"),
+    cv2.IMREAD_REDUCED_GRAYSCALE_8: (8, "GRAY"),
+}
+
+
+def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
+    """The array ``cv2.imdecode(data, flags)`` gives, decoded by simplejpeg; None where that path
+    does not apply (another colour space, an unusual flag, bytes it refuses: OpenCV decides)."""
+    try:
+        h, w, space, _ = simplejpeg.decode_jpeg_header(data)
+    except ValueError:
+        return None
+    if space not in ("YCbCr", "Gray"):
+        return None
+    if flags == cv2.IMREAD_UNCHANGED:
+        flags = cv2.IMREAD_COLOR if space == "YCbCr" else cv2.IMREAD_GRAYSCALE
+    if flags not in _JPEG_FLAGS:
+        return None
+    r, out_space = _JPEG_FLAGS[flags]
+    # libjpeg scales by M/8; the smallest scale reaching ceil(size / r) is exactly 1/r.
+    kw = {} if r == 1 else {"min_height": -(-h // r), "min_width": -(-w // r)}
+    try:
+        arr = simplejpeg.decode_jpeg(data, colorspace=out_space, **kw)
+    except ValueError:
+        return None
+    return arr[..., 0] if out_space == "GRAY" else arr
+
+
 def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
-    """Decode image bytes with OpenCV (BGR for colour); SampleError if undecodable."""
+    """Decode image bytes as OpenCV does (BGR for colour; ``flags`` are OpenCV's read flags);
+    SampleError if undecodable. JPEG goes through libjpeg-turbo directly (simplejpeg) when it
+    can: bit-identical to OpenCV's result (tests/test_images.py), faster."""
+    if simplejpeg is not None and data[:3] == b"\xff\xd8\xff":
+        arr = _decode_jpeg(data, flags)
+        if arr is not None:
+            return arr
     arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if arr is None:
         raise SampleError("image bytes do not decode")
