@@ -19,6 +19,9 @@ WRIST, INDEX_MCP, MIDDLE_MCP, LITTLE_MCP = 0, 5, 9, 17
 FINGER_CHAINS = ((0, 1, 2, 3, 4), (0, 5, 6, 7, 8), (0, 9, 10, 11, 12), (0, 13, 14, 15, 16), (0, 17, 18, 19, 20))
 
 
+FINGERS = np.array(FINGER_CHAINS)
+
+
 def _unit(v: np.ndarray) -> np.ndarray | None:
     n = float(np.linalg.norm(v))
     return None if not np.isfinite(n) or n < 1e-9 else v / n
@@ -48,14 +51,10 @@ def palm_view_deg(joints3d, side: str = "right") -> float:
 def finger_flexion_deg(joints3d) -> float:
     """Mean over the fingers of the summed bend angles at MCP, PIP and DIP (degrees); NaN without 3D joints."""
     j = np.asarray(joints3d, np.float64)
-    if not np.isfinite(j).all():
+    bones = j[FINGERS[:, 1:]] - j[FINGERS[:, :-1]]          # (5 fingers, 4 bones, 3)
+    length = np.linalg.norm(bones, axis=-1, keepdims=True)
+    if not np.isfinite(length).all() or (length < 1e-9).any():
         return float("nan")
-    total = 0.0
-    for chain in FINGER_CHAINS:
-        bones = [j[b] - j[a] for a, b in zip(chain[:-1], chain[1:])]
-        for u, v in zip(bones[:-1], bones[1:]):
-            u, v = _unit(u), _unit(v)
-            if u is None or v is None:
-                return float("nan")
-            total += float(np.degrees(np.arccos(np.clip(u @ v, -1.0, 1.0))))
-    return total / len(FINGER_CHAINS)
+    u = bones / length
+    cos = np.clip((u[:, :-1] * u[:, 1:]).sum(-1), -1.0, 1.0)  # (5, 3): consecutive bones
+    return float(np.degrees(np.arccos(cos)).sum() / len(FINGER_CHAINS))

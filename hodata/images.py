@@ -96,18 +96,14 @@ def check_decodes(data: bytes) -> None:
     decode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8)
 
 
-try:  # libjpeg-turbo without OpenCV's overhead: the same pixels, 1.3-2.3x faster (benchmarks/bench_loader.py)
+try:  # libjpeg-turbo without OpenCV's overhead: the same pixels, ~1.9x faster for a full decode
     import simplejpeg
 except ImportError:  # pragma: no cover - a dependency; OpenCV decodes everything without it
     simplejpeg = None
 
-# OpenCV read flag -> (DCT scale denominator, simplejpeg colour space) for the JPEG fast path.
-_JPEG_FLAGS = {
-    cv2.IMREAD_COLOR: (1, "BGR"), cv2.IMREAD_REDUCED_COLOR_2: (2, "BGR"), cv2.IMREAD_REDUCED_COLOR_4: (4, "BGR"),
-    cv2.IMREAD_REDUCED_COLOR_8: (8, "BGR"), cv2.IMREAD_GRAYSCALE: (1, "GRAY"),
-    cv2.IMREAD_REDUCED_GRAYSCALE_2: (2, "GRAY"), cv2.IMREAD_REDUCED_GRAYSCALE_4: (4, "GRAY"),
-    cv2.IMREAD_REDUCED_GRAYSCALE_8: (8, "GRAY"),
-}
+# OpenCV read flag -> (DCT scale denominator, simplejpeg colour space) for the JPEG fast path. Only
+# full-size reads: for DCT-reduced ones OpenCV is as fast (measured 0.94-1.05x), so it keeps them.
+_JPEG_FLAGS = {cv2.IMREAD_COLOR: (1, "BGR"), cv2.IMREAD_GRAYSCALE: (1, "GRAY")}
 
 
 def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
@@ -123,11 +119,9 @@ def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
         flags = cv2.IMREAD_COLOR if space == "YCbCr" else cv2.IMREAD_GRAYSCALE
     if flags not in _JPEG_FLAGS:
         return None
-    r, out_space = _JPEG_FLAGS[flags]
-    # libjpeg scales by M/8; the smallest scale reaching ceil(size / r) is exactly 1/r.
-    kw = {} if r == 1 else {"min_height": -(-h // r), "min_width": -(-w // r)}
+    _, out_space = _JPEG_FLAGS[flags]
     try:
-        arr = simplejpeg.decode_jpeg(data, colorspace=out_space, **kw)
+        arr = simplejpeg.decode_jpeg(data, colorspace=out_space)
     except ValueError:
         return None
     return arr[..., 0] if out_space == "GRAY" else arr
@@ -135,8 +129,8 @@ def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
 
 def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """Decode image bytes as OpenCV does (BGR for colour; ``flags`` are OpenCV's read flags);
-    SampleError if undecodable. JPEG goes through libjpeg-turbo directly (simplejpeg) when it
-    can: bit-identical to OpenCV's result (tests/test_images.py), faster."""
+    SampleError if undecodable. A full-size JPEG read goes through libjpeg-turbo directly
+    (simplejpeg) when it can: bit-identical to OpenCV's result (tests/test_images.py), faster."""
     if simplejpeg is not None and data[:3] == b"\xff\xd8\xff":
         arr = _decode_jpeg(data, flags)
         if arr is not None:
