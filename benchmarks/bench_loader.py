@@ -11,8 +11,9 @@ F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
     crop (2.2 x the joint box) and resize to 256x256;
 (b) hodata's streaming loader over the shards (train mode, augmentation off so the work per
     sample is the same crop + resize);
-(c) the decode limit: decoding the same JPEG bytes in full in a tight loop with the same
-    decoder (OpenCV), one process;
+(c) the decode limit: decoding the same JPEG bytes in full in a tight loop, one process, with
+    OpenCV (the decoder of the webdataset peer) and with simplejpeg (hodata's full-size
+    decoder: the same pixels, faster);
 (d) a plain webdataset pipeline over the same shards doing the same work: cv2 decode of the
     full JPEG, the 2.2 x joint-box crop to the crop size, the arrays as numpy.
 
@@ -150,23 +151,33 @@ def main() -> int:
             cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         return len(jpegs) / (time.perf_counter() - t)
 
+    def run_c_simplejpeg():
+        import simplejpeg
+
+        t = time.perf_counter()
+        for data in jpegs:
+            simplejpeg.decode_jpeg(data, colorspace="BGR")
+        return len(jpegs) / (time.perf_counter() - t)
+
     cv2.setNumThreads(1)
     print(f"{n} samples, batch {B}, workers {W}, crop {a.crop}, cores {os.cpu_count()}, "
           f"{platform.processor() or platform.machine()}")
     c = run_c()
+    cs = run_c_simplejpeg()
     res = {"benchmark": "loader", "samples": n, "batch": B, "crop": a.crop, "cores": os.cpu_count(),
-           "decode_limit": c, "runs": []}
-    print(f"(c) decode limit, 1 process      : {c:8.0f} samples/s")
+           "decode_limit": c, "decode_limit_simplejpeg": cs, "runs": []}
+    print(f"(c) decode limit, 1 process      : {c:8.0f} samples/s (OpenCV), {cs:.0f} samples/s (simplejpeg)")
     for workers in sorted({W, 1}, reverse=True):
         for cold in (False, True):
             label = f"{'cold' if cold else 'warm'}, {workers} worker{'s' if workers > 1 else ''}"
             fa, fb, fd = run_a(cold, workers), run_b(cold, workers), run_d(cold, workers)
             res["runs"].append({"workers": workers, "cold": cold, "per_file": fa, "hodata": fb, "webdataset": fd,
-                                "b_over_a": fb / fa, "b_over_d": fb / fd, "per_worker_b_over_c": fb / workers / c})
+                                "b_over_a": fb / fa, "b_over_d": fb / fd, "per_worker_b_over_c": fb / workers / c,
+                                "per_worker_b_over_c_simplejpeg": fb / workers / cs})
             print(f"[{label}] (a) per-file loader       : {fa:8.0f} samples/s")
             print(f"[{label}] (d) plain webdataset      : {fd:8.0f} samples/s")
             print(f"[{label}] (b) hodata stream loader  : {fb:8.0f} samples/s   b/a {fb / fa:.2f}   b/d {fb / fd:.2f}   "
-                  f"per-worker b/c {fb / workers / c:.2f}")
+                  f"per-worker b/c {fb / workers / c:.2f} (simplejpeg limit {fb / workers / cs:.2f})")
     if a.work is None:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(res))
