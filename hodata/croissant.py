@@ -59,6 +59,14 @@ def describe(out_dir) -> dict:
         p = o.file(fname)
         files.append({"@type": "cr:FileObject", "@id": fname, "name": fname, "contentUrl": fname,
                       "encodingFormat": fmt, "contentSize": f"{p.stat().st_size} B", "sha256": sha256_file(p)})
+    # The conversion's date: when its manifest was written (a local output; a bucket's objects
+    # carry no portable date).
+    converted = None
+    if not o.is_remote:
+        import datetime
+
+        stamp = (Path(o.dir) / MANIFEST).stat().st_mtime
+        converted = datetime.datetime.fromtimestamp(stamp, datetime.timezone.utc).date().isoformat()
     # What the tars hold, member by member (one FileSet per kind of member, inside every shard).
     shards = [{"@id": s["name"]} for s in m["shards"]]
     index = pq.read_table(o.file(INDEX), columns=["image_format"]) if "image_format" in pq.read_schema(
@@ -94,7 +102,8 @@ def describe(out_dir) -> dict:
         "version": __version__,
         "citeAs": CITATIONS.get(m["dataset"], ""),
         "creator": {"@type": "sc:Organization", "name": "hodata (conversion of the original dataset)"},
-        "datePublished": PUBLISHED.get(m["dataset"], ""), "keywords": ["hand-object", "3D hand pose", "webdataset", m["dataset"]],
+        "datePublished": PUBLISHED.get(m["dataset"], ""),
+        **({"dateModified": converted} if converted else {}), "keywords": ["hand-object", "3D hand pose", "webdataset", m["dataset"]],
         "distribution": files,
         "recordSet": [{"@type": "cr:RecordSet", "@id": "samples", "name": "samples",
                        "description": "one record per sample of index.parquet (in shard order)",

@@ -60,5 +60,8 @@ def test_installed_copy_writes_cards_and_finds_the_demo_recipe(wheel, minus_val,
     assert p.returncode == 0, p.stderr
     card = (out / "README.md").read_text()
     assert "pretty_name: DexYCB" in card and "config_name: default" in card
+    p = subprocess.run([sys.executable, "-m", "hodata", "demo", "--help"], cwd=tmp_path, env=env, capture_output=True,
+                       text=True)
+    assert p.returncode == 0 and "usage" in p.stdout
     # the checkout's own entry point agrees
     assert run_hodata("card", out).returncode == 0

@@ -142,5 +142,9 @@ def test_croissant_description_validates(outputs, tmp_path):
     assert {"shard-images", "shard-meta", "shard-arrays"} <= set(sets)
     assert all({c["@id"] for c in f["containedIn"]} == set(shards) for f in sets.values())
     assert sets["shard-images"]["encodingFormat"] == "image/jpeg" and doc["datePublished"] == "2021"
+    import datetime
+
+    stamp = (outputs / "minus-val" / "manifest.json").stat().st_mtime
+    assert doc["dateModified"] == datetime.datetime.fromtimestamp(stamp, datetime.timezone.utc).date().isoformat()
     ds = mlc.Dataset(jsonld=str(tmp_path / "croissant.json"))  # raises ValidationError when invalid
     assert ds.metadata.name == doc["name"]
