@@ -142,3 +142,26 @@ def test_cache_fills_atomically_and_evicts_least_recently_used(server, tmp_path)
     assert not any("tmp" in p.name for p in (tmp_path / "c").iterdir())
     # a new version of a file (another sha256) is another cache entry, never the stale one
     assert cache.fetch(f"{base}/f3.bin", "v2") != cache.fetch(f"{base}/f3.bin")
+
+
+def _fetch_all(args):
+    from hodata.remote import ShardCache
+
+    cache_dir, urls = args
+    cache = ShardCache(cache_dir, max_bytes=10 ** 9)
+    return [cache.fetch(u).read_bytes() for u in urls]
+
+
+def test_several_processes_share_one_cache(server, tmp_path):
+    import multiprocessing as mp
+
+    root, base = server
+    for i in range(6):
+        (root / f"s{i}.tar").write_bytes(bytes([i]) * 200_000)
+    urls = [f"{base}/s{i}.tar" for i in range(6)]
+    with mp.get_context("fork").Pool(4) as pool:  # four "workers" of one node, the same shards at once
+        results = pool.map(_fetch_all, [(str(tmp_path / "c"), urls)] * 4)
+    for got in results:
+        assert got == [bytes([i]) * 200_000 for i in range(6)]
+    names = {p.name for p in (tmp_path / "c").iterdir()} - {".lock"}
+    assert len(names) == 6 and all(n.endswith(".tar") and not n.startswith(".") for n in names)  # no half files
