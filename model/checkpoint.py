@@ -23,7 +23,7 @@ def load_checkpoint(path) -> dict:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(f"checkpoint {path}: refused (not plain tensors and config: {first})") from None
     if not isinstance(ck, dict) or "model" not in ck:
-        raise CheckpointError(f"checkpoint {path}: not a model.train checkpoint (no 'model' entry)")
+        raise CheckpointError(f"checkpoint {path}: not a hodata.model.train checkpoint (no 'model' entry)")
     return ck
 
 

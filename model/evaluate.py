@@ -1,4 +1,4 @@
-"""``python -m model.evaluate --checkpoint RUN/final.pt --data OUTPUT_DIR --out DIR``.
+"""``python -m hodata.model.evaluate --checkpoint RUN/final.pt --data OUTPUT_DIR --out DIR``.
 
 Predictions for every sample of the output (eval loader: each sample once, in index order) and
 the scores: root-relative hand error, AUC and PCK (``pck.png``), object Chamfer, and with
@@ -62,7 +62,7 @@ def run(checkpoint, data_dir, out_dir, contact: bool = False, batch_size: int = 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m hodata.model.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, type=Path)
     ap.add_argument("--data", required=True, type=remote.location, help="an output folder or its URL")

@@ -1,5 +1,5 @@
 """Predictions over an evaluation loader and their scores — the one evaluation loop, used by
-training's periodic evaluation and by ``python -m model.evaluate``.
+training's periodic evaluation and by ``python -m hodata.model.evaluate``.
 
 Predictions are returned in each **sample's own camera frame**: the network sees left hands
 mirrored into right ones (``flipped``) and, in training, rotated crops (``crop_rotation``), so

@@ -1,4 +1,4 @@
-"""Training from hodata shards: ``python -m model.train --config FILE`` (YAML).
+"""Training from hodata shards: ``python -m hodata.model.train --config FILE`` (YAML).
 
 A run is a list of stages (the paper's schedule: Adam 1e-4 for 400 epochs, then encoders frozen
 and 1e-5 for 100); ObMan pretraining and each fine-tuning are runs of their own, a fine-tuning
@@ -379,7 +379,7 @@ def train(cfg: dict, progress: bool = True) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model.train", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m hodata.model.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True, type=Path)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -387,7 +387,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     if not a.config.is_file():
-        print(f"model.train: error: --config {a.config}: not found", file=sys.stderr)
+        print(f"hodata.model.train: error: --config {a.config}: not found", file=sys.stderr)
         return 2
     try:
         cfg = yaml.safe_load(a.config.read_text())
@@ -398,7 +398,7 @@ def main(argv=None) -> int:
             cfg[k] = yaml.safe_load(v)
         res = train(check_config(cfg), progress=not a.no_progress)
     except ConfigError as e:
-        print(f"model.train: error: {e}", file=sys.stderr)
+        print(f"hodata.model.train: error: {e}", file=sys.stderr)
         return 2
     first, lastrow = (res["log"][0], res["log"][-1]) if res["log"] else ({}, {})
     print(f"{cfg.get('name', 'train')}: {res['state']['step']} steps, loss {first.get('loss', float('nan')):.1f} -> "

@@ -18,8 +18,13 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
     d = tmp_path_factory.mktemp("wheel")
+    had_build = (REPO / "build").exists()
     p = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(d),
                         str(REPO)], capture_output=True, text=True)
+    if not had_build:  # setuptools builds in the source tree; leave the checkout as it was
+        import shutil
+
+        shutil.rmtree(REPO / "build", ignore_errors=True)
     if p.returncode != 0:
         pytest.skip(f"cannot build a wheel here: {p.stderr[-300:]}")
     return next(d.glob("hodata-*.whl"))
