@@ -316,6 +316,14 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # e.g. `hodata presets | head`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as e:
+        from hodata.remote import RemoteError
+
+        if not isinstance(e, RemoteError):
+            raise
+        print(f"hodata: error: {e}; check the location and the backend's credentials, then run the same command "
+              "again (a conversion keeps its finished shards)", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("hodata: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130

@@ -28,6 +28,11 @@ BACKOFF_S = 0.2      # first wait; doubled after each failed attempt
 DEFAULT_CACHE_BYTES = 50 * 10 ** 9
 
 
+class RemoteError(OSError):
+    """A remote read or write that still failed after the retries (the command reports it in one
+    line; the loader skips the shard; a conversion keeps its finished shards)."""
+
+
 class Stats:
     """Counters of this process's remote reads (retries are logged as they happen)."""
 
@@ -84,7 +89,7 @@ def _retrying(what: str, fn):
             raise
         except Exception as e:  # noqa: BLE001 - network and server errors of any backend
             if attempt == RETRIES:
-                raise OSError(f"{what}: failed after {RETRIES} attempts ({type(e).__name__}: {e})") from None
+                raise RemoteError(f"{what}: failed after {RETRIES} attempts ({type(e).__name__}: {e})") from None
             Stats.retries += 1
             log.warning("hodata.remote: %s failed (%s: %s); retry %d in %.1f s", what, type(e).__name__, e,
                         attempt, delay)

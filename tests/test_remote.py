@@ -165,3 +165,15 @@ def test_several_processes_share_one_cache(server, tmp_path):
         assert got == [bytes([i]) * 200_000 for i in range(6)]
     names = {p.name for p in (tmp_path / "c").iterdir()} - {".lock"}
     assert len(names) == 6 and all(n.endswith(".tar") and not n.startswith(".") for n in names)  # no half files
+
+
+def test_an_unreachable_server_is_one_line_and_exit_2(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    p = run_hodata("verify", f"http://127.0.0.1:{port}/out")
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    errors = [line for line in p.stderr.splitlines() if line.startswith("hodata: error:")]
+    assert len(errors) == 1 and "failed after 5 attempts" in errors[0]
