@@ -121,6 +121,16 @@ def test_kill_and_resume_and_partitions_on_two_machines(s3, dex_tree, local_ref,
     assert _bucket_hashes(s3, "bucket/p", tmp_path) == _local_hashes(local_ref)
 
 
+def test_a_stale_staging_folder_never_blocks_the_bucket(s3, dex_tree, tmp_path):
+    staging = tmp_path / "st"
+    _convert(dex_tree, "s3://bucket/s1", "--shard-size", "30", staging=staging)  # leaves a plan in staging
+    # another conversion into another (empty) prefix from the same staging folder: the bucket decides
+    _convert(dex_tree, "s3://bucket/s2", "--shard-size", "40", staging=staging)
+    s3.invalidate_cache()
+    assert s3.exists("bucket/s2/manifest.json")
+    assert json.loads(s3.cat_file("bucket/s2/manifest.json"))["shard_size"] == 40
+
+
 def test_a_bucket_prefix_with_other_data_or_another_conversion_is_refused(s3, dex_tree, tmp_path):
     s3.pipe("bucket/theirs/data.csv", b"a,b\n")
     p = _convert(dex_tree, "s3://bucket/theirs", check=2, staging=tmp_path / "x")

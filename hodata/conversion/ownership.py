@@ -75,6 +75,16 @@ def clear_outputs(out: Path) -> None:
     remove_stale_temp_files(out)
 
 
+def holds(out: Path, fp: dict) -> bool:
+    """Whether ``out`` holds the conversion with fingerprint ``fp`` (or no conversion at all)."""
+    try:
+        return json.loads((out / PLAN_DIR / PLAN_META).read_text()).get("fingerprint") == fp
+    except FileNotFoundError:
+        return True
+    except (OSError, ValueError):
+        return False
+
+
 def prepare(out: Path, fp: dict, resume: bool) -> None:
     """Make ``out`` ready for the conversion with fingerprint ``fp``: keep what a resumed run of
     the same conversion can reuse, refuse a different one unless ``resume`` is off (then clear)."""

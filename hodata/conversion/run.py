@@ -63,12 +63,16 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
     out = opts.out
     options.check(source, opts)
     fp = options.fingerprint(source, preset, opts)
-    ownership.prepare(out, fp, opts.resume)
     url = opts.remote_out
     if url:
         from hodata.conversion import remote_out
 
+        # The bucket decides what may be resumed or replaced; the staging folder is hodata's own
+        # scratch space, emptied when it holds another conversion.
         remote_out.prepare(url, fp, opts.resume)
+        ownership.prepare(out, fp, opts.resume and ownership.holds(out, fp))
+    else:
+        ownership.prepare(out, fp, opts.resume)
     plan_dir = out / PLAN_DIR
 
     runner = None
