@@ -33,7 +33,7 @@ MUTATIONS = [
     ("fingerprint-shard-size", "hodata/conversion/options.py", '"extras": sorted(opts.extras), "shard_size": opts.shard_size,',
      '"extras": sorted(opts.extras),', "tests/test_writer.py"),
     ("resume-rewrites", "hodata/conversion/run.py",
-     "todo = [i for i in mine if not (opts.resume and (out / stats_name(opts.name, i)).exists())]",
+     "todo = [i for i in mine if i not in finished]",
      "todo = list(mine)", "tests/test_writer.py"),
     ("enospc-as-reject", "hodata/conversion/shards.py", "raise  # the output device is full: not this sample's fault",
      "pass", "tests/test_writer.py"),
