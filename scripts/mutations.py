@@ -71,6 +71,9 @@ def run(name, rel, old, new, selection) -> bool | None:
             print(f"{name}: the original text is no longer in {rel}; update the table")
             return None
         path.write_text(text.replace(old, new, 1))
+        # hodata.model is the top-level model/ folder, mapped there by the (editable) install, which
+        # points at the main checkout: make the scratch tree's own model/ the one its hodata finds.
+        (tree / "hodata" / "model").symlink_to(tree / "model", target_is_directory=True)
         env = {**os.environ, "PYTHONPATH": str(tree)}
         p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
                             *selection.split()], cwd=tree, env=env, capture_output=True, text=True)
