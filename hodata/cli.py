@@ -13,6 +13,7 @@ from pathlib import Path
 
 from hodata import __version__
 from hodata.errors import UsageError
+from hodata.remote import location
 
 
 class _Parser(argparse.ArgumentParser):
@@ -119,13 +120,6 @@ def cmd_convert(args) -> int:
         return 1
     print(summary["line"])
     return 0
-
-
-def location(text: str):
-    """A command-line folder: a local path, or an fsspec URL (s3://, gs://, https://) kept as text."""
-    from hodata import remote
-
-    return remote.location(text)
 
 
 def cmd_verify(args) -> int:

@@ -101,16 +101,16 @@ try:  # libjpeg-turbo without OpenCV's overhead: the same pixels, ~1.9x faster f
 except ImportError:  # pragma: no cover - a dependency; OpenCV decodes everything without it
     simplejpeg = None
 
-# OpenCV read flag -> (DCT scale denominator, simplejpeg colour space) for the JPEG fast path. Only
-# full-size reads: for DCT-reduced ones OpenCV is as fast (measured 0.94-1.05x), so it keeps them.
-_JPEG_FLAGS = {cv2.IMREAD_COLOR: (1, "BGR"), cv2.IMREAD_GRAYSCALE: (1, "GRAY")}
+# OpenCV read flag -> simplejpeg colour space for the JPEG fast path. Only full-size reads: for
+# DCT-reduced ones OpenCV is as fast (measured 0.94-1.05x), so it keeps them.
+_JPEG_FLAGS = {cv2.IMREAD_COLOR: "BGR", cv2.IMREAD_GRAYSCALE: "GRAY"}
 
 
 def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
     """The array ``cv2.imdecode(data, flags)`` gives, decoded by simplejpeg; None where that path
     does not apply (another colour space, an unusual flag, bytes it refuses: OpenCV decides)."""
     try:
-        h, w, space, _ = simplejpeg.decode_jpeg_header(data)
+        _, _, space, _ = simplejpeg.decode_jpeg_header(data)
     except ValueError:
         return None
     if space not in ("YCbCr", "Gray"):
@@ -119,7 +119,7 @@ def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
         flags = cv2.IMREAD_COLOR if space == "YCbCr" else cv2.IMREAD_GRAYSCALE
     if flags not in _JPEG_FLAGS:
         return None
-    _, out_space = _JPEG_FLAGS[flags]
+    out_space = _JPEG_FLAGS[flags]
     try:
         arr = simplejpeg.decode_jpeg(data, colorspace=out_space)
     except ValueError:

@@ -8,7 +8,9 @@ once (by numpy itself) and cached. Object arrays are refused: no pickles anywher
 from __future__ import annotations
 
 import io
+import struct
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -90,8 +92,6 @@ _LOCAL = b"PK\x03\x04"
 def _zip_members(data: bytes) -> dict[str, tuple[int, int, int, int, int]]:
     """name -> (method, local header offset, compressed size, size, crc32) from the central
     directory; ValueError for what this reader does not handle (zip64, encryption, damage)."""
-    import struct
-
     end = data.rfind(_EOCD, max(0, len(data) - 65557))
     if end < 0 or len(data) < end + 22:
         raise ValueError("no end of central directory")
@@ -111,9 +111,6 @@ def _zip_members(data: bytes) -> dict[str, tuple[int, int, int, int, int]]:
 
 
 def _zip_read(data: bytes, members: dict, name: str) -> bytes:
-    import struct
-    import zlib
-
     if name not in members:
         raise KeyError(name)
     method, off, csize, size, crc = members[name]

@@ -93,7 +93,9 @@ class Output:
     _keys: dict | None = field(default=None, repr=False)
     _offsets: dict = field(default_factory=dict, repr=False)
     cache: object = field(default=None, repr=False)  # hodata.remote.ShardCache of a remote output
-    _local: dict = field(default_factory=dict, repr=False)
+    _files: dict = field(default_factory=dict, repr=False)   # remote output: name -> fetched local copy
+    _folder: Path | None = field(default=None, repr=False)   # where those copies are
+    _shard_paths: dict = field(default_factory=dict, repr=False)  # remote output: shard name -> cached file
 
     @classmethod
     def open(cls, d, *, require_shards: bool = True, cache=None) -> "Output":
@@ -127,19 +129,20 @@ class Output:
         missing remote file gives a path that does not exist)."""
         if not self.is_remote:
             return self.dir / name
-        if name not in self._local:
+        if name not in self._files:
             import tempfile
 
             from hodata import remote
 
-            folder = self._local.setdefault("", Path(tempfile.mkdtemp(prefix="hodata-remote-")))
-            dest = folder / name
+            if self._folder is None:
+                self._folder = Path(tempfile.mkdtemp(prefix="hodata-remote-"))
+            dest = self._folder / name
             try:
                 remote.download(remote.join(self.dir, name), dest)
             except FileNotFoundError:
                 pass
-            self._local[name] = dest
-        return self._local[name]
+            self._files[name] = dest
+        return self._files[name]
 
     def shard_source(self, shard):
         """What ``tario.iter_tar_samples`` reads for a shard: its local file, or — for a remote
@@ -162,15 +165,13 @@ class Output:
             from hodata import remote
 
             self.cache = remote.ShardCache()  # random access needs a local copy
-        known = self._local.get(("shard", name))
+        known = self._shard_paths.get(name)
         if known is not None and known.is_file():  # fetched by this process and not evicted since
             return known
         from hodata import remote
 
-        if "shas" not in self._local:
-            self._local["shas"] = {s["name"]: s.get("sha256", "") for s in self.manifest.get("shards", [])}
-        path = self.cache.fetch(remote.join(self.dir, name), self._local["shas"].get(name, ""))
-        self._local[("shard", name)] = path
+        sha = next((s.get("sha256", "") for s in self.manifest.get("shards", []) if s["name"] == name), "")
+        path = self._shard_paths[name] = self.cache.fetch(remote.join(self.dir, name), sha)
         return path
 
     # --- paths -----------------------------------------------------------------------

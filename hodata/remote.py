@@ -116,6 +116,18 @@ def open_stream(url: str, block_size: int = 1 << 22):
     return _retrying(f"opening {url}", lambda: fs.open(url, "rb", block_size=block_size))
 
 
+def listing(url: str) -> list[str]:
+    """Names of the entries directly under ``url`` (fresh, not a cached listing); empty when there
+    is nothing there."""
+    fs = _filesystem(url)
+    fs.invalidate_cache()
+    try:
+        names = _retrying(f"listing {url}", lambda: fs.ls(url, detail=False))
+    except FileNotFoundError:
+        return []
+    return [n.rstrip("/").rsplit("/", 1)[-1] for n in names]
+
+
 def exists(url: str) -> bool:
     fs = _filesystem(url)
     return bool(_retrying(f"checking {url}", lambda: fs.exists(url)))

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hodata import conventions, geometry, images, npio
+from hodata import conventions, geometry, handpose, images, npio
 from hodata.errors import SampleError
 
 SCHEMA_VERSION = 1
@@ -299,8 +299,6 @@ def summary(s: Sample, objects=None) -> dict:
         "hand_bbox_w": float(box[2] - box[0]), "hand_bbox_h": float(box[3] - box[1]),
         "joints_in_image": int(inside.sum()), "hand_obj_dist_mm": dist,
     }
-    from hodata import handpose
-
     j3 = a["joints3d"].astype(np.float64)
     wrist2d = j2[conventions.ROOT_JOINT].astype(np.float64)
     azimuth, elevation = handpose.hand_direction_deg(j3) if flags["has_hand3d"] else (float("nan"),) * 2

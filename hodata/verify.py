@@ -248,9 +248,8 @@ def _mirror(url: str) -> Path:
 def _remote_tars(url: str) -> list[str]:
     from hodata import remote
 
-    fs = remote._filesystem(url)
     try:
-        return [p.rstrip("/").rsplit("/", 1)[-1] for p in fs.glob(remote.join(url, "*.tar"))]
+        return [n for n in remote.listing(url) if n.endswith(".tar")]
     except Exception:  # noqa: BLE001 - a server that cannot list (plain HTTP): nothing to compare
         return []
 

@@ -38,19 +38,10 @@ def staging_dir(url: str, given=None) -> Path:
     return base / hashlib.sha256(url.encode()).hexdigest()[:16]
 
 
-def _listing(url: str) -> list[str]:
-    fs = remote._filesystem(url)
-    fs.invalidate_cache()
-    try:
-        return [p.rstrip("/").rsplit("/", 1)[-1] for p in fs.ls(url, detail=False)]
-    except FileNotFoundError:
-        return []
-
-
 def prepare(url: str, fp: dict, resume: bool) -> None:
     """The bucket side of ``ownership.prepare``: refuse a prefix that holds something else or a
     different conversion (unless not resuming: then remove what that conversion wrote)."""
-    names = _listing(url)
+    names = remote.listing(url)
     plan_url = remote.join(remote.join(url, PLAN_DIR), PLAN_META)
     old = None
     if PLAN_DIR in names:
@@ -83,7 +74,7 @@ def clear(url: str, name: str | None) -> None:
     """Remove what a hodata conversion wrote under ``url`` (its named shards and stats, the plan,
     the fixed files) — nothing else."""
     pat = re.compile(rf"^{re.escape(name)}-\d{{6}}(\.tar|_stats\.json)$") if name else None
-    for n in _listing(url):
+    for n in remote.listing(url):
         if (pat and pat.match(n)) or n in FINAL_FILES:
             remote.remove(remote.join(url, n))
     fs = remote._filesystem(url)
@@ -102,7 +93,7 @@ def upload_plan(staging: Path, url: str) -> None:
 
 def done_shards(url: str, name: str, n_shards: int) -> set[int]:
     """The shards whose stats file is in the bucket."""
-    present = set(_listing(url))
+    present = set(remote.listing(url))
     return {i for i in range(n_shards) if stats_name(name, i) in present}
 
 
