@@ -59,9 +59,7 @@ def mano_right(tmp_path_factory):
 @pytest.fixture(scope="session")
 def minus_val(dex_tree, tmp_path_factory):
     """DexYCB⁻ minus-val of the small tree, 20-sample shards (the model tests' data)."""
-    from helpers import run_hodata
+    from helpers import convert_dexycb
 
-    out = tmp_path_factory.mktemp("model_data") / "minus-val"
-    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "minus-val", "--out", out,
-               "--shard-size", "20", "--no-progress", check=0)
-    return out
+    return convert_dexycb(dex_tree, "minus-val", tmp_path_factory.mktemp("model_data") / "minus-val",
+                          "--shard-size", "20")

@@ -21,6 +21,13 @@ def run_hodata(*args, check=None):
     return p
 
 
+def convert_dexycb(root, split, out, *extra):
+    """``hodata convert`` of a DexYCB tree's preset into ``out`` (must succeed); returns ``out``."""
+    run_hodata("convert", "--dataset", "dexycb", "--root", root, "--split", split, "--out", out, "--no-progress",
+               *extra, check=0)
+    return out
+
+
 def one_line_error(p) -> str:
     """The single 'hodata: error: ...' line of a failed run (warnings may precede it; no traceback)."""
     assert "Traceback" not in p.stderr, p.stderr

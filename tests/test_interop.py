@@ -9,7 +9,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
-from helpers import run_hodata
+from helpers import convert_dexycb, run_hodata
 
 
 @pytest.fixture(scope="module")
@@ -18,9 +18,7 @@ def two_outputs(dex_tree, tmp_path_factory):
     from hodata.synthetic import generator
 
     base = tmp_path_factory.mktemp("interop")
-    dex = base / "dexycb-s0-val"
-    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", dex,
-               "--shard-size", "40", "--no-progress", check=0)
+    dex = convert_dexycb(dex_tree, "s0-val", base / "dexycb-s0-val", "--shard-size", "40")
     root = generator("ho3d").generate(base / "HO3D", frames_per_sequence=1).root
     ho3d = base / "ho3d-train"
     run_hodata("convert", "--dataset", "ho3d", "--root", root, "--split", "train", "--out", ho3d,

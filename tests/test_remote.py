@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import run_hodata
+from helpers import convert_dexycb, run_hodata
 
 pytest.importorskip("aiohttp")  # fsspec's HTTP backend (hodata[http])
 
@@ -47,10 +47,7 @@ def server(tmp_path):
 
 @pytest.fixture(scope="module")
 def s0_val(dex_tree, tmp_path_factory):
-    out = tmp_path_factory.mktemp("remote") / "s0-val"
-    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", out,
-               "--shard-size", "40", "--no-progress", check=0)
-    return out
+    return convert_dexycb(dex_tree, "s0-val", tmp_path_factory.mktemp("remote") / "s0-val", "--shard-size", "40")
 
 
 def _served(s0_val, server):
