@@ -10,17 +10,21 @@ F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
     the labels npz and the sequence's meta.yml and the camera's intrinsics yml, then the same
     crop (2.2 x the joint box) and resize to 256x256;
 (b) hodata's streaming loader over the shards (train mode, augmentation off so the work per
-    sample is the same crop + resize);
+    sample is the same crop + resize), with its region decoding of the JPEG and, as a second
+    row, with whole-image decoding (region_decode=False);
 (c) the decode limit: decoding the same JPEG bytes in full in a tight loop, one process, with
     OpenCV (the decoder of the webdataset peer) and with simplejpeg (hodata's full-size
     decoder: the same pixels, faster);
 (d) a plain webdataset pipeline over the same shards doing the same work: cv2 decode of the
     full JPEG, the 2.2 x joint-box crop to the crop size, the arrays as numpy.
 
-(a), (b) and (d) use the same worker count and batch size, timed warm (files in the page cache)
-and cold (evicted with posix_fadvise(DONTNEED) first), once with --workers and once with one
-worker (the per-worker figure without contention for the 2 cores). Prints samples/s and the
-ratios b/a, b/d and per-worker b/c; the last line is one JSON object with every figure.
+(a), (b) and (d) use the same worker count and batch size, timed warm (files in the page cache;
+--repeats runs of each, interleaved with (c), medians) and cold (evicted with
+posix_fadvise(DONTNEED) first; one run), once with --workers and once with one worker (the
+per-worker figure without contention for the 2 cores). Rates are samples/s after the first
+batch — the steady rate of persistent workers — with the rate from the start (worker start-up
+included) in brackets. Prints the ratios b/a, b/d and per-worker b/c; the last line is one JSON
+object with every figure.
 """
 
 from __future__ import annotations
@@ -86,6 +90,7 @@ def main() -> int:
     ap.add_argument("--crop", type=int, default=256, help="crop side (256 as the model; smaller crops let the "
                                                            "JPEG be decoded at reduced scale)")
     ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--repeats", type=int, default=3, help="warm runs of each pipeline, interleaved; medians")
     a = ap.parse_args()
     from hodata.sources.dexycb import DexYCB
     from hodata.stream import LoaderConfig, make_loader
@@ -112,24 +117,30 @@ def main() -> int:
     tree_files = [p for p in tree.glob("*/*/*/*") if p.is_file()] + list(tree.glob("*/*/meta.yml"))
     shard_files = [p for o in outs for p, _ in Output.open(o).shards]
 
+    def timed(batches, B):
+        """(samples/s from the start, samples/s after the first batch): the second is the
+        steady rate of persistent workers, without their start-up."""
+        t0 = time.perf_counter()
+        it = iter(batches)
+        next(it)
+        t1 = time.perf_counter()
+        k = 1 + sum(1 for _ in it)
+        t2 = time.perf_counter()
+        return k * B / (t2 - t0), (k - 1) * B / (t2 - t1)
+
     def run_a(cold, W):
         if cold:
             evict(tree_files)
-        dl = torch.utils.data.DataLoader(PerFileDataset(tree, rows, crop_size=a.crop), batch_size=B, shuffle=True,
-                                         num_workers=W, drop_last=True, generator=torch.Generator().manual_seed(0))
-        t = time.perf_counter()
-        k = sum(1 for _ in dl)
-        return k * B / (time.perf_counter() - t)
+        return timed(torch.utils.data.DataLoader(PerFileDataset(tree, rows, crop_size=a.crop), batch_size=B,
+                                                 shuffle=True, num_workers=W, drop_last=True,
+                                                 generator=torch.Generator().manual_seed(0)), B)
 
-    def run_b(cold, W):
+    def run_b(cold, W, region=True):
         if cold:
             evict(shard_files)
         cfg = LoaderConfig(dirs=outs, batch_size=B, num_workers=W, augment=False, epoch_batches=n_batches,
-                           shuffle_buffer=500, crop_size=a.crop)
-        t = time.perf_counter()
-        loader = make_loader(cfg)
-        k = sum(1 for _ in loader)
-        return k * B / (time.perf_counter() - t)
+                           shuffle_buffer=500, crop_size=a.crop, region_decode=region)
+        return timed(make_loader(cfg), B)
 
     def run_d(cold, W):
         import webdataset as wds
@@ -138,12 +149,9 @@ def main() -> int:
             evict(shard_files)
         ds = (wds.WebDataset([str(p) for p in shard_files], shardshuffle=False, empty_check=False)
               .map(lambda s: plain_crop(s, a.crop)).batched(B, partial=False))
-        dl = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=W)
-        t = time.perf_counter()
-        k = sum(1 for _ in dl)
-        return k * B / (time.perf_counter() - t)
+        return timed(torch.utils.data.DataLoader(ds, batch_size=None, num_workers=W), B)
 
-    jpegs = [p.read_bytes() for p in sorted(tree.glob("*/*/*/color_*.jpg"))]
+    jpegs = [p.read_bytes() for p in sorted(tree.glob("*/*/*/color_*.jpg"))][:2000]
 
     def run_c():
         t = time.perf_counter()
@@ -159,25 +167,48 @@ def main() -> int:
             simplejpeg.decode_jpeg(data, colorspace="BGR")
         return len(jpegs) / (time.perf_counter() - t)
 
+    from statistics import median
+
+    from hodata import images
+
     cv2.setNumThreads(1)
     print(f"{n} samples, batch {B}, workers {W}, crop {a.crop}, cores {os.cpu_count()}, "
-          f"{platform.processor() or platform.machine()}")
-    c = run_c()
-    cs = run_c_simplejpeg()
+          f"{platform.processor() or platform.machine()}, region decoder "
+          f"{'built' if images.REGION_DECODE else 'NOT built (whole images decoded)'}, median of {a.repeats} "
+          "interleaved warm runs")
     res = {"benchmark": "loader", "samples": n, "batch": B, "crop": a.crop, "cores": os.cpu_count(),
-           "decode_limit": c, "decode_limit_simplejpeg": cs, "runs": []}
-    print(f"(c) decode limit, 1 process      : {c:8.0f} samples/s (OpenCV), {cs:.0f} samples/s (simplejpeg)")
+           "region_decoder": images.REGION_DECODE, "repeats": a.repeats, "runs": []}
     for workers in sorted({W, 1}, reverse=True):
         for cold in (False, True):
             label = f"{'cold' if cold else 'warm'}, {workers} worker{'s' if workers > 1 else ''}"
-            fa, fb, fd = run_a(cold, workers), run_b(cold, workers), run_d(cold, workers)
-            res["runs"].append({"workers": workers, "cold": cold, "per_file": fa, "hodata": fb, "webdataset": fd,
-                                "b_over_a": fb / fa, "b_over_d": fb / fd, "per_worker_b_over_c": fb / workers / c,
-                                "per_worker_b_over_c_simplejpeg": fb / workers / cs})
-            print(f"[{label}] (a) per-file loader       : {fa:8.0f} samples/s")
-            print(f"[{label}] (d) plain webdataset      : {fd:8.0f} samples/s")
-            print(f"[{label}] (b) hodata stream loader  : {fb:8.0f} samples/s   b/a {fb / fa:.2f}   b/d {fb / fd:.2f}   "
-                  f"per-worker b/c {fb / workers / c:.2f} (simplejpeg limit {fb / workers / cs:.2f})")
+            reps = 1 if cold else a.repeats
+            m: dict[str, list] = {k: [] for k in ("c", "cs", "a", "b", "b_whole", "d")}
+            for r in range(reps):  # interleaved, so the machine's drift hits every pipeline alike
+                m["c"].append(run_c())
+                m["cs"].append(run_c_simplejpeg())
+                if r == 0:
+                    m["a"].append(run_a(cold, workers))
+                m["b"].append(run_b(cold, workers))
+                m["b_whole"].append(run_b(cold, workers, region=False))
+                m["d"].append(run_d(cold, workers))
+            c, cs = median(m["c"]), median(m["cs"])
+            run = {"workers": workers, "cold": cold, "decode_limit": c, "decode_limit_simplejpeg": cs}
+            for k in ("a", "b", "b_whole", "d"):
+                run[k + "_total"] = median(x[0] for x in m[k])
+                run[k + "_steady"] = median(x[1] for x in m[k])
+            fa, fb, fbw, fd = (run[k + "_steady"] for k in ("a", "b", "b_whole", "d"))
+            run.update(b_over_a=fb / fa, b_over_d=fb / fd, per_worker_b_over_c=fb / workers / c,
+                       per_worker_b_over_c_simplejpeg=fb / workers / cs, region_gain=fb / fbw,
+                       b_over_d_total=run["b_total"] / run["d_total"])
+            res["runs"].append(run)
+            print(f"[{label}] (c) decode limit, 1 process: {c:6.0f}/s OpenCV, {cs:.0f}/s simplejpeg")
+            print(f"[{label}] samples/s after the first batch (from the start):")
+            print(f"[{label}]   (a) per-file loader          {fa:6.0f} ({run['a_total']:.0f})")
+            print(f"[{label}]   (d) plain webdataset         {fd:6.0f} ({run['d_total']:.0f})")
+            print(f"[{label}]   (b) hodata, whole-image decode {fbw:4.0f} ({run['b_whole_total']:.0f})")
+            print(f"[{label}]   (b) hodata stream loader     {fb:6.0f} ({run['b_total']:.0f})   b/a {fb / fa:.2f}   "
+                  f"b/d {fb / fd:.2f} ({run['b_over_d_total']:.2f})   per-worker b/c {fb / workers / c:.2f} "
+                  f"(simplejpeg limit {fb / workers / cs:.2f})   region decoding {fb / fbw:.2f}x")
     if a.work is None:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(res))

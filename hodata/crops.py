@@ -4,7 +4,7 @@ geometry can be used and tested without the training extra.
 ``process(sample, objects, cfg, rng, point_rng)`` takes any config with the crop fields of
 ``hodata.stream.LoaderConfig`` (``crop_size``, ``crop_scale``, ``center_jitter``, ``scale_sigma``,
 ``scale_clip``, ``rotation``, ``color_jitter``, ``flip_left``, ``object_points``,
-``reduced_decode``). The crop is exact: the stored 3D joints project with the returned K onto
+``reduced_decode``, ``region_decode``). The crop is exact: the stored 3D joints project with the returned K onto
 the returned 2D joints, and the pixels are the source warped by K_crop·R·K⁻¹.
 """
 
@@ -46,7 +46,7 @@ def crop_transform(sample: schema.Sample, cfg, rng: np.random.Generator | None):
         theta = float(rng.uniform(-cfg.rotation, cfg.rotation))
     R = _rot_z(theta)
     K = a["intrinsics"].astype(np.float64)
-    H = K @ R @ np.linalg.inv(K)
+    H = K @ R @ np.linalg.inv(K) if theta else np.eye(3)
     c = H @ np.array([centre[0], centre[1], 1.0])
     s = cfg.crop_size / side
     M = np.array([[s, 0.0, -s * (c[0] - side / 2)], [0.0, s, -s * (c[1] - side / 2)], [0.0, 0.0, 1.0]])
@@ -56,27 +56,61 @@ def crop_transform(sample: schema.Sample, cfg, rng: np.random.Generator | None):
 _REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
-def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(BGR image, affine from that image to the crop). When the crop shrinks the image by a
-    factor >= 2 and the bytes are JPEG, the image is decoded at 1/r scale in the DCT domain
-    (r = 2, 4 or 8, the largest that keeps the crop at or below the decoded resolution): libjpeg
-    then skips most of the inverse transform and the warp reads r² fewer pixels. A reduced pixel
-    u' covers full-resolution pixels r·u' … r·u' + r − 1, so its centre is r·u' + (r − 1)/2
-    (measured on a position-encoding JPEG: within 0.1 px); the returned affine includes that
-    map, so the crop's geometry — and K_crop, which never sees the decoded size — is unchanged.
-    PNG is always decoded in full (OpenCV's reduced PNG read subsamples without filtering)."""
-    scale = float(np.sqrt(abs(np.linalg.det(A[:, :2]))))  # crop pixels per source pixel
+def _source_box(A: np.ndarray, out_size: int, width: int, height: int, margin: int = 3):
+    """(x0, y0, x1, y1): the pixels of a width x height image that warping by A into an
+    out_size square reads, with ``margin`` pixels to spare (bilinear reads one pixel past a
+    sample, and a region decode's outermost column is not the full decode's); None when the
+    crop lies wholly outside the image."""
+    (a, b, c), (d, e, f) = cv2.invertAffineTransform(A).tolist()
+    n = out_size - 1
+    xs = (c, a * n + c, b * n + c, (a + b) * n + c)  # the inverse map of the crop's corner pixels
+    ys = (f, d * n + f, e * n + f, (d + e) * n + f)
+    x0, x1 = max(math.floor(min(xs)) - margin, 0), min(math.ceil(max(xs)) + margin + 1, width)
+    y0, y1 = max(math.floor(min(ys)) - margin, 0), min(math.ceil(max(ys)) + margin + 1, height)
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True, out_size: int | None = None,
+                    image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(BGR image, affine from that image to the crop): only what the crop needs is decoded.
+
+    * Reduced scale: when the crop shrinks the image by a factor >= 2 and the bytes are JPEG, the
+      image is decoded at 1/r scale in the DCT domain (r = 2, 4 or 8, the largest that keeps the
+      crop at or below the decoded resolution): libjpeg then skips most of the inverse transform
+      and the warp reads r² fewer pixels. A reduced pixel u' covers full-resolution pixels
+      r·u' … r·u' + r − 1, so its centre is r·u' + (r − 1)/2 (measured on a position-encoding
+      JPEG: within 0.1 px).
+    * Region: given the crop's side ``out_size`` and the image's (width, height), a JPEG is
+      decoded only over the rectangle the warp reads (``images.decode_region``) — for a hand crop
+      of a 640x480 frame about a sixth of the pixels. The warp of that rectangle gives the full
+      decode's crop: every pixel it reads is the full decode's.
+
+    The returned affine includes both maps, so the crop's geometry — and K_crop, which never sees
+    the decoded size — is unchanged. PNG is always decoded in full (OpenCV's reduced PNG read
+    subsamples without filtering)."""
+    scale = math.sqrt(abs(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]))  # crop pixels per source pixel
+    is_jpeg = data[:3] == b"\xff\xd8\xff"
     r = 1
-    if reduced and data[:3] == b"\xff\xd8\xff":
+    if reduced and is_jpeg:
         for cand in (8, 4, 2):
             if scale * cand <= 1.0:
                 r = cand
                 break
+    if r > 1:
+        T = np.array([[r, 0.0, (r - 1) / 2], [0.0, r, (r - 1) / 2], [0.0, 0.0, 1.0]])
+        A = (np.vstack([A, [0.0, 0.0, 1.0]]) @ T)[:2]
+    if is_jpeg and out_size is not None and image_size is not None and images.REGION_DECODE:
+        w, h = -(-image_size[0] // r), -(-image_size[1] // r)  # libjpeg rounds scaled sizes up
+        box = _source_box(A, out_size, w, h)
+        got = images.decode_region(data, box, image_size, r) if box is not None else None
+        if got is not None:
+            region, x, y = got
+            A_region = A.copy()
+            A_region[:, 2] += A[:, :2] @ np.array([x, y], dtype=np.float64)
+            return region, A_region
     if r == 1:
         return images.decode(data, cv2.IMREAD_COLOR), A
-    img = images.decode(data, _REDUCED_FLAGS[r])
-    T = np.array([[r, 0.0, (r - 1) / 2], [0.0, r, (r - 1) / 2], [0.0, 0.0, 1.0]])
-    return img, (np.vstack([A, [0.0, 0.0, 1.0]]) @ T)[:2]
+    return images.decode(data, _REDUCED_FLAGS[r]), A
 
 
 def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None,
@@ -85,7 +119,8 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     a = sample.arrays
     A, R, K_crop = crop_transform(sample, cfg, rng)
     S = cfg.crop_size
-    img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode)
+    img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode,
+                                 S if cfg.region_decode else None, (sample.width, sample.height))
     crop = cv2.warpAffine(img, A_img, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     if rng is not None and cfg.color_jitter:
         crop = _color_jitter(crop[..., ::-1], cfg.color_jitter, rng)[..., ::-1]
@@ -143,7 +178,7 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     return {
         # uint8 across the worker boundary and to the device (4x less to copy); to_device
         # normalises it where the model runs.
-        "image": np.ascontiguousarray(crop.transpose(2, 0, 1)[::-1]),  # BGR HWC -> RGB CHW, one copy
+        "image": _rgb_planes(crop),
         "K": z(K_crop), "joints3d": z(j3), "joints3d_rel": z(j3 - root if has_j3 else np.zeros((21, 3))),
         "root3d": z(root), "joints2d": z(j2), "hand_verts": z(verts), "obj_points": z(obj_pts),
         "mano_pose": z(a["mano_pose"]), "mano_betas": z(a["mano_betas"]), "mano_trans": z(a["mano_trans"]),
@@ -155,6 +190,14 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
         "side": "right" if flipped else sample.side,
         "mano_convention": sample.mano_convention,
     }
+
+
+def _rgb_planes(bgr: np.ndarray) -> np.ndarray:
+    """BGR (H, W, 3) -> RGB (3, H, W), contiguous: cv2.split writes straight into the planes
+    (4x faster than numpy's strided copy)."""
+    out = np.empty((3, *bgr.shape[:2]), np.uint8)
+    cv2.split(bgr, [out[2], out[1], out[0]])
+    return out
 
 
 def _color_jitter(rgb: np.ndarray, jitter, rng) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 Conversion passes the source file's bytes through unchanged: it reads the size from the header,
 checks the end-of-image marker (the common truncated download) and decodes at 1/8 scale
-(``check_decodes``), so what it stores decodes. ``decode`` is the full decode.
+(``check_decodes``), so what it stores decodes. ``decode`` is the full decode, ``decode_region``
+the decode of one rectangle of a JPEG (the training crop's source pixels).
 """
 
 from __future__ import annotations
@@ -125,6 +126,34 @@ def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
     except ValueError:
         return None
     return arr[..., 0] if out_space == "GRAY" else arr
+
+
+try:  # the compiled region decoder (setup.py); optional, whole images are decoded without it
+    from hodata import _jpegregion
+except ImportError:  # pragma: no cover - depends on the build
+    _jpegregion = None
+
+REGION_DECODE = _jpegregion is not None
+
+
+def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, int],
+                  denom: int = 1) -> tuple[np.ndarray, int, int] | None:
+    """(BGR pixels, x, y) of the JPEG's region ``box`` = (x0, y0, x1, y1) in the image decoded at
+    1/``denom`` scale, placed at (x, y) of that image: only those rows and columns are
+    inverse-transformed, and nothing below y1 is read. ``size`` is the full-size (width, height)
+    the sample declares; a JPEG of another size is not decoded here. x <= x0 (an iMCU boundary)
+    and the returned width reaches at least x1. The outermost returned columns may differ from a
+    full decode where they are not the image's own edge (libjpeg's horizontal chroma upsampling
+    lacks its neighbour there); every other pixel is the full decode's exactly. None where the
+    region decoder is not built, the bytes are not a YCbCr/greyscale JPEG or do not decode:
+    callers then decode in full (and ``decode`` gives the error)."""
+    if _jpegregion is None or data[:3] != b"\xff\xd8\xff":
+        return None
+    try:
+        buf, x, y, w, h = _jpegregion.decode_region(data, *box, size[0], size[1], denom)
+    except ValueError:
+        return None
+    return np.frombuffer(buf, np.uint8).reshape(h, w, 3), x, y
 
 
 def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:

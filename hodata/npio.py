@@ -8,6 +8,7 @@ once (by numpy itself) and cached. Object arrays are refused: no pickles anywher
 from __future__ import annotations
 
 import io
+import math
 import struct
 import zipfile
 import zlib
@@ -15,7 +16,7 @@ import zlib
 import numpy as np
 
 _WRITE_HEADERS: dict[tuple, bytes] = {}
-_READ_HEADERS: dict[bytes, tuple[np.dtype, tuple, bool]] = {}
+_READ_HEADERS: dict[bytes, tuple[np.dtype, tuple, str, int]] = {}
 
 
 def npy_bytes(a: np.ndarray) -> bytes:
@@ -47,14 +48,13 @@ def npy_load(data: bytes) -> np.ndarray:
         dtype, shape, fortran = _parse_header(data)
         if dtype.hasobject:
             raise ValueError("object arrays are not allowed")
-        info = _READ_HEADERS[header] = (dtype, shape, fortran)
-    dtype, shape, fortran = info
-    count = int(np.prod(shape)) if shape else 1
-    body = data[start + hlen:]
-    if len(body) < count * dtype.itemsize:
+        info = _READ_HEADERS[header] = (dtype, shape, "F" if fortran else "C", math.prod(shape))
+    dtype, shape, order, count = info
+    offset = start + hlen
+    if len(data) - offset < count * dtype.itemsize:
         raise ValueError("truncated .npy data")
-    a = np.frombuffer(body, dtype=dtype, count=count)
-    return a.reshape(shape, order="F" if fortran else "C").copy()
+    a = np.frombuffer(data, dtype=dtype, count=count, offset=offset)  # a view: the copy below is the only one
+    return a.reshape(shape, order=order).copy()
 
 
 def _parse_header(data: bytes):

@@ -72,6 +72,7 @@ class LoaderConfig:
     world_size: int | None = None
     pin_memory: bool = False            # page-locked batches, for non-blocking copies to a GPU
     reduced_decode: bool = True         # JPEG decoded at 1/2, 1/4 or 1/8 when the crop shrinks it that much
+    region_decode: bool = True          # JPEG decoded only over the crop's source rectangle (when built)
     cache_dir: str | None = None        # remote outputs: local shard cache (default: the user's cache folder);
     cache_bytes: int | None = None      # its limit (default $HODATA_CACHE_BYTES or 50 GB, LRU); "off" / 0 in train
                                         # mode: shards streamed sequentially, nothing kept on disk
@@ -100,11 +101,38 @@ def check_one_release(outputs: list[Output]) -> None:
 
 # --- one sample: hodata.crops (numpy only) ---------------------------------------------
 def collate(items: list[dict]) -> dict:
+    """One batch from per-sample dicts: strings as lists, arrays stacked. Inside a worker every
+    array of the batch is a view of one shared-memory block, written in place: the batch then
+    crosses to the main process as one file descriptor and no copy (torch would otherwise move
+    each of the ~25 tensors to shared memory separately, copying the 6 MB image)."""
+    arrays = {k: np.asarray(v) for k, v in items[0].items() if not isinstance(v, str)}
+    align = 64
+    offsets, total = {}, 0
+    for k, v in arrays.items():
+        offsets[k] = total
+        total += -(-len(items) * v.nbytes // align) * align
+    block = _batch_block(total)
     out = {}
-    for k in items[0]:
-        vals = [it[k] for it in items]
-        out[k] = vals if isinstance(vals[0], str) else torch.as_tensor(np.stack(vals))
+    for k, v in items[0].items():
+        if k not in arrays:
+            out[k] = [it[k] for it in items]
+            continue
+        a = arrays[k]
+        dtype = torch.from_numpy(a.reshape(-1)[:0]).dtype
+        t = torch.empty(0, dtype=dtype).set_(block, offsets[k] // a.itemsize, (len(items), *a.shape))
+        np.stack([it[k] for it in items], out=t.numpy())
+        out[k] = t
     return out
+
+
+def _batch_block(nbytes: int) -> torch.UntypedStorage:
+    """Storage for a whole batch: shared memory in a DataLoader worker, plain memory elsewhere."""
+    if torch.utils.data.get_worker_info() is None:
+        return torch.UntypedStorage(nbytes)
+    try:  # what torch's default_collate does in workers: allocate in shared memory, no copy later
+        return torch.UntypedStorage._new_shared(nbytes)
+    except AttributeError:  # pragma: no cover - a torch without it: one move, still one descriptor
+        return torch.UntypedStorage(nbytes).share_memory_()
 
 
 # --- ranks and workers --------------------------------------------------------------------

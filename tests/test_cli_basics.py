@@ -16,7 +16,7 @@ def test_convert_verify_stats_work_without_torch(tmp_path):
             # the crop geometry needs no torch either: crop one converted sample
             "from hodata.output import Output; from hodata.crops import process; import numpy as np\n"
             "o = Output.open(r + '/o'); k = o.index(['key']).column('key')[0].as_py()\n"
-            "class C: crop_size, crop_scale, color_jitter, flip_left, object_points, reduced_decode = 64, 2.2, (), False, 8, True\n"
+            "class C: crop_size, crop_scale, color_jitter, flip_left, object_points, reduced_decode, region_decode = 64, 2.2, (), False, 8, True, True\n"
             "x = process(o.sample(k), o.objects(), C, None, np.random.default_rng(0))\n"
             "codes.append(0 if x['image'].shape == (3, 64, 64) else 1)\n"
             "sys.exit(max(codes))\n")

@@ -26,11 +26,14 @@ def outs(dex_tree, tmp_path_factory):
     return base
 
 
-def _gradient_sample(rng, fmt=".png", depth=0.5):
-    """An image whose colour encodes the pixel position, with a hand ``depth`` m in front."""
+def _gradient_sample(rng, fmt=".png", depth=0.5, texture=False):
+    """An image whose colour encodes the pixel position (or, with ``texture``, sharp colour noise
+    that any misplaced or wrongly decoded pixel shows), with a hand ``depth`` m in front."""
     w, h = 640, 480
     u, v = np.meshgrid(np.arange(w), np.arange(h))
     img = np.dstack([u * 255.0 / (w - 1), v * 255.0 / (h - 1), np.full((h, w), 128.0)]).round().astype(np.uint8)
+    if texture:
+        img = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
     png = cv2.imencode(fmt, img, [cv2.IMWRITE_JPEG_QUALITY, 100] if fmt == ".jpg" else [])[1].tobytes()
     K = np.array([[600.0, 0, 321.0], [0, 590.0, 238.0], [0, 0, 1]])  # fx != fy on purpose
     j3 = rng.normal(0, 0.03, (21, 3)) + [0.02, -0.01, depth]
@@ -315,6 +318,29 @@ def test_reduced_jpeg_decoding_keeps_the_crop_exact(depth, crop_size):
     enc_v = crop[..., 1].ravel()[inside] * 479 / 255
     assert inside.sum() > 100
     assert abs(np.mean(enc_u - src[inside, 0])) < 0.25 and abs(np.mean(enc_v - src[inside, 1])) < 0.25
+
+
+@pytest.mark.parametrize("depth, crop_size, jitter", [(0.6, 256, 0.2), (0.3, 256, 0.2), (0.5, 64, 0.2), (0.6, 256, 1.5)])
+def test_region_decoding_gives_the_full_decodes_crop(depth, crop_size, jitter):
+    """Decoding only the crop's source rectangle of the JPEG (alone, and with a reduced scale)
+    gives the crop of the full decode: the same targets, the same pixels up to the warp's own
+    float rounding of a shifted origin (one level, on a few pixels). jitter 1.5 moves the crop
+    across the image's edges, so the rectangle is clipped there."""
+    from test_images import _require_region_decoder
+
+    _require_region_decoder()
+    rng = np.random.default_rng(5)
+    s = _gradient_sample(rng, ".jpg", depth, texture=True)
+    for trial in range(6):
+        kw = dict(dirs=[], color_jitter=(), rotation=0.5, crop_size=crop_size, center_jitter=jitter)
+        out = process(s, None, LoaderConfig(**kw), np.random.default_rng(trial), np.random.default_rng(1))
+        full = process(s, None, LoaderConfig(**kw, region_decode=False), np.random.default_rng(trial),
+                       np.random.default_rng(1))
+        for k in ("K", "joints2d", "joints3d"):
+            np.testing.assert_array_equal(out[k], full[k])
+        d = np.abs(out["image"].astype(int) - full["image"].astype(int))
+        assert d.max() <= 1 and (d > 0).mean() < 1e-3, (d.max(), (d > 0).mean())
+        assert (full["image"] > 0).any()
 
 
 def test_decode_sample_with_plain_webdataset_and_wids(dex_tree, tmp_path):

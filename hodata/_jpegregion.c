@@ -1,0 +1,165 @@
+/* Region decoding of a JPEG with libjpeg-turbo's libjpeg API: only the rows and columns a crop
+ * needs go through the inverse DCT, upsampling and colour conversion (jpeg_crop_scanline and
+ * jpeg_skip_scanlines), and nothing below the region is read at all.
+ *
+ * No maintained Python binding exposes partial decompression (simplejpeg, PyTurboJPEG, imagecodecs,
+ * OpenCV and Pillow decode whole images or crop losslessly in the DCT domain), hence this small
+ * module. hodata.jpegregion is its Python face and falls back to a full decode when the module was
+ * not built (no C compiler or no libjpeg headers at install time).
+ *
+ * Errors: libjpeg's error_exit must not return, so it longjmps back here and the call raises
+ * ValueError; warnings (corrupt entropy data that libjpeg recovers from) are ignored, as OpenCV
+ * ignores them. The image's declared size is checked against the caller's before any buffer is
+ * sized by it, so a hostile header cannot make this allocate more than the caller expects.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <setjmp.h>
+#include <stdio.h>
+#include <string.h>
+
+#include <jpeglib.h>
+
+struct region_error {
+    struct jpeg_error_mgr pub;
+    jmp_buf jump;
+    char message[JMSG_LENGTH_MAX];
+};
+
+static void region_error_exit(j_common_ptr cinfo)
+{
+    struct region_error *err = (struct region_error *)cinfo->err;
+    (*cinfo->err->format_message)(cinfo, err->message);
+    longjmp(err->jump, 1);
+}
+
+static void region_ignore_warning(j_common_ptr cinfo, int level)
+{
+    (void)cinfo;
+    (void)level;
+}
+
+static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
+{
+    static char *keywords[] = {"data", "x0", "y0", "x1", "y1", "width", "height", "denom", NULL};
+    Py_buffer data;
+    int x0, y0, x1, y1, width, height, denom = 1;
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "y*iiiiii|i", keywords, &data, &x0, &y0, &x1, &y1,
+                                     &width, &height, &denom))
+        return NULL;
+    if (denom != 1 && denom != 2 && denom != 4 && denom != 8) {
+        PyBuffer_Release(&data);
+        PyErr_SetString(PyExc_ValueError, "denom must be 1, 2, 4 or 8");
+        return NULL;
+    }
+
+    /* volatile: these change between setjmp and a possible longjmp */
+    struct jpeg_decompress_struct cinfo;
+    struct region_error err;
+    PyObject *volatile out = NULL;
+    volatile int created = 0;
+    JDIMENSION xoff = 0, cropped_width = 0;
+    int rows = 0, out_w = 0, out_h = 0;
+
+    memset(&cinfo, 0, sizeof(cinfo));
+    cinfo.err = jpeg_std_error(&err.pub);
+    err.pub.error_exit = region_error_exit;
+    err.pub.emit_message = region_ignore_warning;
+    err.message[0] = '\0';
+    if (setjmp(err.jump)) {
+        if (created)
+            jpeg_destroy_decompress(&cinfo);
+        Py_XDECREF(out);
+        PyBuffer_Release(&data);
+        PyErr_Format(PyExc_ValueError, "JPEG does not decode: %s", err.message);
+        return NULL;
+    }
+    jpeg_create_decompress(&cinfo);
+    created = 1;
+    jpeg_mem_src(&cinfo, (const unsigned char *)data.buf, (unsigned long)data.len);
+    jpeg_read_header(&cinfo, TRUE);
+    if ((int)cinfo.image_width != width || (int)cinfo.image_height != height) {
+        jpeg_destroy_decompress(&cinfo);
+        PyBuffer_Release(&data);
+        PyErr_Format(PyExc_ValueError, "JPEG is %ux%u, expected %dx%d", cinfo.image_width, cinfo.image_height,
+                     width, height);
+        return NULL;
+    }
+    if (cinfo.jpeg_color_space != JCS_YCbCr && cinfo.jpeg_color_space != JCS_GRAYSCALE) {
+        jpeg_destroy_decompress(&cinfo);
+        PyBuffer_Release(&data);
+        PyErr_SetString(PyExc_ValueError, "JPEG colour space is neither YCbCr nor greyscale");
+        return NULL;
+    }
+    cinfo.out_color_space = JCS_EXT_BGR;  /* OpenCV's channel order; greyscale is replicated */
+    cinfo.scale_num = 1;
+    cinfo.scale_denom = (unsigned int)denom;
+    jpeg_calc_output_dimensions(&cinfo);
+    out_w = (int)cinfo.output_width;
+    out_h = (int)cinfo.output_height;
+    if (x0 < 0) x0 = 0;
+    if (y0 < 0) y0 = 0;
+    if (x1 > out_w) x1 = out_w;
+    if (y1 > out_h) y1 = out_h;
+    if (x1 <= x0 || y1 <= y0) {
+        jpeg_destroy_decompress(&cinfo);
+        PyBuffer_Release(&data);
+        PyErr_SetString(PyExc_ValueError, "region lies outside the image");
+        return NULL;
+    }
+
+    jpeg_start_decompress(&cinfo);
+    xoff = (JDIMENSION)x0;
+    cropped_width = (JDIMENSION)(x1 - x0);
+    if (xoff != 0 || cropped_width != cinfo.output_width)
+        jpeg_crop_scanline(&cinfo, &xoff, &cropped_width);  /* moves xoff left to an iMCU boundary */
+    rows = y1 - y0;
+    out = PyByteArray_FromStringAndSize(NULL, (Py_ssize_t)cropped_width * 3 * rows);
+    if (out == NULL) {
+        jpeg_destroy_decompress(&cinfo);
+        PyBuffer_Release(&data);
+        return NULL;
+    }
+    {
+        unsigned char *dst = (unsigned char *)PyByteArray_AS_STRING(out);
+        size_t stride = (size_t)cropped_width * 3;
+        /* libjpeg's calls below can longjmp; the GIL is taken back on that path too */
+        PyThreadState *state = PyEval_SaveThread();
+        if (setjmp(err.jump)) {
+            PyEval_RestoreThread(state);
+            jpeg_destroy_decompress(&cinfo);
+            Py_XDECREF(out);
+            PyBuffer_Release(&data);
+            PyErr_Format(PyExc_ValueError, "JPEG does not decode: %s", err.message);
+            return NULL;
+        }
+        if (y0 > 0)
+            jpeg_skip_scanlines(&cinfo, (JDIMENSION)y0);
+        while ((int)cinfo.output_scanline < y1) {
+            JSAMPROW row = dst + (size_t)((int)cinfo.output_scanline - y0) * stride;
+            jpeg_read_scanlines(&cinfo, &row, 1);
+        }
+        jpeg_abort_decompress(&cinfo);  /* the rows below the region are never read */
+        PyEval_RestoreThread(state);
+    }
+    jpeg_destroy_decompress(&cinfo);
+    PyBuffer_Release(&data);
+    return Py_BuildValue("Niiii", out, (int)xoff, y0, (int)cropped_width, rows);
+}
+
+static PyMethodDef methods[] = {
+    {"decode_region", (PyCFunction)(void (*)(void))decode_region, METH_VARARGS | METH_KEYWORDS,
+     "decode_region(data, x0, y0, x1, y1, width, height, denom=1) -> (bytearray, x, y, w, h)\n\n"
+     "BGR pixels of rows y0..y1-1 and (at least) columns x0..x1-1 of the JPEG decoded at 1/denom\n"
+     "scale; x <= x0 is where the returned columns start (an iMCU boundary). width and height are\n"
+     "the full-size image's expected dimensions. ValueError when the bytes do not decode."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_jpegregion", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit__jpegregion(void)
+{
+    return PyModule_Create(&module);
+}
