@@ -42,6 +42,7 @@ static void region_ignore_warning(j_common_ptr cinfo, int level)
 
 static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
 {
+    (void)self;
     static char *keywords[] = {"data", "x0", "y0", "x1", "y1", "width", "height", "denom", NULL};
     Py_buffer data;
     int x0, y0, x1, y1, width, height, denom = 1;
@@ -122,8 +123,8 @@ static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
         return NULL;
     }
     {
-        unsigned char *dst = (unsigned char *)PyByteArray_AS_STRING(out);
-        size_t stride = (size_t)cropped_width * 3;
+        unsigned char *volatile dst = (unsigned char *)PyByteArray_AS_STRING(out);
+        const size_t stride = (size_t)cropped_width * 3;
         /* libjpeg's calls below can longjmp; the GIL is taken back on that path too */
         PyThreadState *state = PyEval_SaveThread();
         if (setjmp(err.jump)) {
@@ -148,7 +149,61 @@ static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
     return Py_BuildValue("Niiii", out, (int)xoff, y0, (int)cropped_width, rows);
 }
 
+/* check_jpeg(data) -> (width, height, multiple_scans): everything libjpeg validates before a
+ * single-scan JPEG's entropy-coded data — markers, tables, frame and scan header (the tables are
+ * checked when decompression starts) — without decoding pixels. A progressive or multi-scan JPEG
+ * has further scan headers inside that data: it is only header-checked here and multiple_scans
+ * is true (the caller decodes it). ValueError where libjpeg reports an error. */
+static PyObject *check_jpeg(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer data;
+    if (!PyArg_ParseTuple(args, "y*", &data))
+        return NULL;
+    struct jpeg_decompress_struct cinfo;
+    struct region_error err;
+    volatile int created = 0;
+    unsigned int width = 0, height = 0;
+    int multiple_scans = 0;
+
+    memset(&cinfo, 0, sizeof(cinfo));
+    cinfo.err = jpeg_std_error(&err.pub);
+    err.pub.error_exit = region_error_exit;
+    err.pub.emit_message = region_ignore_warning;
+    err.message[0] = '\0';
+    PyThreadState *state = PyEval_SaveThread();
+    if (setjmp(err.jump)) {
+        if (created)
+            jpeg_destroy_decompress(&cinfo);
+        PyEval_RestoreThread(state);
+        PyBuffer_Release(&data);
+        PyErr_Format(PyExc_ValueError, "%s", err.message);
+        return NULL;
+    }
+    jpeg_create_decompress(&cinfo);
+    created = 1;
+    jpeg_mem_src(&cinfo, (const unsigned char *)data.buf, (unsigned long)data.len);
+    jpeg_read_header(&cinfo, TRUE);
+    width = cinfo.image_width;
+    height = cinfo.image_height;
+    multiple_scans = jpeg_has_multiple_scans(&cinfo) ? 1 : 0;
+    if (!multiple_scans) {
+        cinfo.scale_num = 1;
+        cinfo.scale_denom = 8;
+        jpeg_start_decompress(&cinfo);  /* reads no entropy-coded data for a single scan */
+    }
+    jpeg_abort_decompress(&cinfo);
+    jpeg_destroy_decompress(&cinfo);
+    PyEval_RestoreThread(state);
+    PyBuffer_Release(&data);
+    return Py_BuildValue("IIO", width, height, multiple_scans ? Py_True : Py_False);
+}
+
 static PyMethodDef methods[] = {
+    {"check_jpeg", check_jpeg, METH_VARARGS,
+     "check_jpeg(data) -> (width, height, multiple_scans)\n\nlibjpeg's validation of everything before a\n"
+     "single-scan JPEG's entropy-coded data (a multi-scan one: its header only, and multiple_scans is\n"
+     "True); ValueError with libjpeg's message otherwise."},
     {"decode_region", (PyCFunction)(void (*)(void))decode_region, METH_VARARGS | METH_KEYWORDS,
      "decode_region(data, x0, y0, x1, y1, width, height, denom=1) -> (bytearray, x, y, w, h)\n\n"
      "BGR pixels of rows y0..y1-1 and (at least) columns x0..x1-1 of the JPEG decoded at 1/denom\n"
@@ -157,7 +212,7 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_jpegregion", NULL, -1, methods};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_jpegregion", NULL, -1, methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__jpegregion(void)
 {

@@ -1,4 +1,4 @@
-"""File checksums, the user's cache directory and atomic writes — one definition for every module."""
+"""File checksums, read-ahead, the user's cache directory and atomic writes — one definition for every module."""
 
 from __future__ import annotations
 
@@ -29,6 +29,28 @@ def check_regular_file(path, max_bytes: int | None = None) -> int:
     if max_bytes is not None and st.st_size > max_bytes:
         raise ValueError(f"{path} is {st.st_size} bytes (more than {max_bytes})")
     return st.st_size
+
+
+def read_ahead(paths) -> None:
+    """Ask the kernel to start reading these files into the page cache (posix_fadvise WILLNEED)
+    and return at once, so their disk reads overlap with work on other files. Only regular files
+    are touched (opened non-blocking: a FIFO cannot stall this); errors are ignored — the reader
+    reports missing or unreadable files itself."""
+    advise = getattr(os, "posix_fadvise", None)
+    if advise is None:  # pragma: no cover - not on this platform (macOS, Windows)
+        return
+    for p in paths:
+        try:
+            fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+        except OSError:
+            continue
+        try:
+            if stat.S_ISREG(os.fstat(fd).st_mode):
+                advise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
 
 
 def cache_dir(kind: str) -> Path | None:

@@ -1,8 +1,8 @@
 """Image bytes: format sniffing, size from the header, cheap integrity checks, decoding.
 
 Conversion passes the source file's bytes through unchanged: it reads the size from the header,
-checks the end-of-image marker (the common truncated download) and decodes at 1/8 scale
-(``check_decodes``), so what it stores decodes. ``decode`` is the full decode, ``decode_region``
+checks the end-of-image marker (the common truncated download) and lets libjpeg validate the
+structure (``check_decodes``), so what it stores decodes. ``decode`` is the full decode, ``decode_region``
 the decode of one rectangle of a JPEG (the training crop's source pixels).
 """
 
@@ -89,11 +89,33 @@ def probe(data: bytes) -> tuple[str, int, int]:
     return fmt, w, h
 
 
+try:  # the compiled region decoder (setup.py); optional, whole images are decoded without it
+    from hodata import _jpegregion
+except ImportError:  # pragma: no cover - depends on the build
+    _jpegregion = None
+
+REGION_DECODE = _jpegregion is not None
+
+
 def check_decodes(data: bytes) -> None:
-    """SampleError unless the bytes decode. A reduced decode (1/8 scale, grey) is enough to find
-    corrupt entropy-coded data and costs a fraction of a full decode for JPEG."""
+    """SampleError unless the bytes decode.
+
+    A single-scan JPEG (baseline or sequential, what cameras write): libjpeg's own validation of
+    markers, tables and the frame and scan headers (``_jpegregion.check_jpeg``, microseconds),
+    without decoding the entropy-coded data — libjpeg, and so OpenCV, reports damage there as a
+    warning and returns an image anyway, so a decode rejects nothing more (tests/test_images.py
+    checks the two agree on hostile variants). A progressive or multi-scan JPEG (its later scan
+    headers lie inside that data), PNG, and any JPEG where the module is not built: a reduced
+    decode (1/8 scale, grey). ``hodata verify`` decodes every image in full."""
     if len(data) == 0:
         raise SampleError("image file is empty")
+    if _jpegregion is not None and data[:3] == b"\xff\xd8\xff":
+        try:
+            multiple_scans = _jpegregion.check_jpeg(data)[2]
+        except ValueError as e:
+            raise SampleError(f"image bytes do not decode ({e})") from None
+        if not multiple_scans:
+            return
     decode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8)
 
 
@@ -126,14 +148,6 @@ def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
     except ValueError:
         return None
     return arr[..., 0] if out_space == "GRAY" else arr
-
-
-try:  # the compiled region decoder (setup.py); optional, whole images are decoded without it
-    from hodata import _jpegregion
-except ImportError:  # pragma: no cover - depends on the build
-    _jpegregion = None
-
-REGION_DECODE = _jpegregion is not None
 
 
 def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, int],

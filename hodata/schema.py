@@ -145,7 +145,9 @@ def make_sample(*, key, dataset, image, ids, side, object_id="", arrays=None, ma
         if a is None:
             full[name] = nan_array(name)
             continue
-        a = np.asarray(a, dtype=np.float64)
+        a = np.asarray(a)
+        if a.dtype not in (np.float64, np.float32):  # via float64, as always (ints, long doubles)
+            a = a.astype(np.float64)
         if a.shape != shape:
             raise SampleError(f"{name} has shape {a.shape}, expected {shape}")
         full[name] = a.astype(ARRAY_DTYPE)
@@ -181,6 +183,8 @@ def validate(s: Sample, expected_extras: tuple[str, ...] | None = None) -> list[
             p.append(f"{name} is {a.dtype}{a.shape}, expected {np.dtype(ARRAY_DTYPE)}{shape}")
             continue
         fin = np.isfinite(a)
+        if fin.all():
+            continue
         if np.isinf(a).any():
             p.append(f"{name} contains inf")
         elif name == "joints3d":

@@ -129,3 +129,37 @@ def _cmyk_jpeg():
     buf = io.BytesIO()
     Image.new("CMYK", (16, 16), (10, 20, 30, 40)).save(buf, "JPEG")
     return buf.getvalue()
+
+
+def test_the_conversion_check_rejects_exactly_what_opencv_cannot_decode():
+    """check_decodes (libjpeg's structural check, no pixel decode for a single-scan JPEG) against
+    an independent oracle, OpenCV's reduced decode, on hostile variants of every JPEG kind:
+    garbled header bytes, garbled entropy data, cuts anywhere. They must agree on every one."""
+    from hodata.errors import SampleError
+
+    rng = np.random.default_rng(0)
+    n = rejected = 0
+    for v in _region_variants():
+        sos = v.index(b"\xff\xda")
+        for t in range(60):
+            b = bytearray(v)
+            kind = t % 3
+            if kind == 0:  # header bytes
+                for _ in range(int(rng.integers(1, 4))):
+                    b[int(rng.integers(2, sos + 12))] = int(rng.integers(0, 256))
+            elif kind == 1:  # entropy-coded data
+                for _ in range(int(rng.integers(1, 30))):
+                    b[int(rng.integers(sos + 12, len(b) - 2))] = int(rng.integers(0, 256))
+            else:  # cut short, end marker kept
+                b = b[:int(rng.integers(2, len(b)))] + b"\xff\xd9"
+            b = bytes(b)
+            opencv_ok = cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
+            try:
+                images.check_decodes(b)
+                ok = True
+            except SampleError:
+                ok = False
+            assert ok == opencv_ok, (t, kind)
+            n += 1
+            rejected += not ok
+    assert n == 540 and rejected > 30  # the damage did reach the decoder's errors

@@ -123,3 +123,49 @@ def test_sources_on_generated_trees_keep_the_contract(dex_tree, tmp_path):
             assert isinstance(cands, Candidates)
             _check_columns(src, cands)
             assert not any(c in cands.private for c in ("key", "object_id", *cls.id_columns))
+
+
+def test_input_files_are_the_files_read_opens(dex_tree, tmp_path):
+    """Every source names the per-sample files its read() opens (the shard writer reads them
+    ahead): each exists, and without any one of them read() rejects the sample naming it."""
+    from hodata.errors import SampleError
+    from hodata.synthetic import generator
+
+    roots = {"dexycb": (dex_tree, {}, "s0-val", ("depth",)),
+             "ho3d": (generator("ho3d").generate(tmp_path / "ho3d", frames_per_sequence=1).root, {}, "train", ()),
+             "fhb": (generator("fhb").generate(tmp_path / "fhb").root, {}, "action-train", ()),
+             "obman": (generator("obman").generate(tmp_path / "ob", tmp_path / "sn").root,
+                       {"shapenet_root": str(tmp_path / "sn")}, "train", ())}
+    for name, (root, opts, preset, extras) in roots.items():
+        src = SOURCES[name](root, opts)
+        cands = src.enumerate(src.preset(preset))
+        row = {c: v[0] for c, v in cands.columns.items()}
+        row.update(source_index=0, plan_index=0)
+        files = src.input_files(row, extras)
+        assert files and all(f.is_file() for f in files), (name, files)
+        src.read(row, extras)
+        for f in files:
+            away = f.with_name(f.name + ".away")
+            f.rename(away)
+            try:
+                with pytest.raises(SampleError, match=f.name.replace(".", r"\.")):
+                    src.read(row, extras)
+            finally:
+                away.rename(f)
+
+
+def test_read_ahead_never_blocks_or_fails(tmp_path):
+    import os
+    import time
+
+    from hodata.files import read_ahead
+
+    regular = tmp_path / "a.bin"
+    regular.write_bytes(b"x" * 10000)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)  # opening it for reading without O_NONBLOCK would wait for a writer forever
+    link = tmp_path / "zero"
+    link.symlink_to("/dev/zero")
+    t = time.monotonic()
+    read_ahead([regular, fifo, link, tmp_path / "missing", tmp_path])
+    assert time.monotonic() - t < 5

@@ -14,10 +14,13 @@ from hodata import schema
 from hodata.conversion import pool, reencode
 from hodata.conversion.options import ConvertOptions
 from hodata.errors import SampleError
-from hodata.files import atomic_write_bytes, temp_path
+from hodata.files import atomic_write_bytes, read_ahead, temp_path
 from hodata.output import shard_name, stats_name
 from hodata.tario import ShardTarWriter
 
+# Samples whose input files are read ahead of the one being converted: enough to keep a disk
+# queue busy, few enough that the page cache still holds them when they are read.
+READ_AHEAD = 16
 TAR_MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed so tars are reproducible
 # errno values of a full device or an exhausted quota: an output problem, never a bad sample
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
@@ -104,7 +107,11 @@ def _write(job: ShardJob, final, tmp) -> dict:
     with open(tmp, "wb") as raw:
         hf = _HashingFile(raw)
         tw = ShardTarWriter(hf, mtime=TAR_MTIME)
-        for row in job.rows:
+        rows = job.rows
+        read_ahead([f for row in rows[:READ_AHEAD] for f in source.input_files(row, extras)])
+        for i, row in enumerate(rows):
+            if i + READ_AHEAD < len(rows):
+                read_ahead(source.input_files(rows[i + READ_AHEAD], extras))
             try:
                 sample = _read_one(ctx, row, opts, extras)
                 fields = schema.encode(sample)

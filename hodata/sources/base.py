@@ -300,6 +300,11 @@ class Source(ABC):
     def read(self, row: dict, extras: tuple[str, ...] = ()) -> Sample:
         """One planned sample in the schema; SampleError when it cannot be converted."""
 
+    def input_files(self, row: dict, extras: tuple[str, ...] = ()) -> list[Path]:
+        """The per-sample files ``read(row, extras)`` will open (the shard writer asks the kernel
+        to read them ahead while it works on earlier samples). Optional: none by default."""
+        return []
+
     def make_sample(self, row: dict, image_path: Path, size: tuple[int, int], size_note: str, **fields) -> Sample:
         """``schema.make_sample`` for a planned row: the key, the dataset and the id columns come
         from the row, a schema violation names the image file it came with, and an image that

@@ -263,14 +263,21 @@ class DexYCB(Source):
         return {o: self.root / "models" / o / "textured_simple.obj" for o in object_ids}
 
     # --- reading --------------------------------------------------------------
-    def _cam_dir(self, row) -> Path:
-        return self.root / row["subject"] / row["sequence"] / row["serial"]
+    def _frame_file(self, row, stem: str, ext: str) -> Path:
+        # one string join (pathlib's per-part joins cost more than the rest of the lookup)
+        return Path(f"{self.root}/{row['subject']}/{row['sequence']}/{row['serial']}/{stem}_{row['frame']:06d}.{ext}")
+
+    def input_files(self, row, extras=()) -> list[Path]:
+        files = [self._frame_file(row, "labels", "npz"), self._frame_file(row, "color", "jpg")]
+        if "depth" in extras:
+            files.append(self._frame_file(row, "aligned_depth_to_color", "png"))
+        return files
 
     def _labels(self, row, with_seg: bool = False) -> dict:
         """Parsed and checked labels of one frame, in the schema's units (``seg`` only on request:
         decompressing it costs more than everything else in the file)."""
         m = self.meta(row["subject"], row["sequence"])
-        path = self._cam_dir(row) / f"labels_{row['frame']:06d}.npz"
+        path = self._frame_file(row, "labels", "npz")
         try:
             lab = read_npz(path, ("pose_y", "pose_m", "joint_3d", "joint_2d") + (("seg",) if with_seg else ()))
             seg = lab.pop("seg", None)
@@ -312,8 +319,7 @@ class DexYCB(Source):
     def read(self, row, extras=()) -> schema.Sample:
         m = self.meta(row["subject"], row["sequence"])
         lab = self._labels(row, with_seg="seg" in extras)
-        cam = self._cam_dir(row)
-        img_path = cam / f"color_{row['frame']:06d}.jpg"
+        img_path = self._frame_file(row, "color", "jpg")
         image = read_image(img_path)
         arrays = {"intrinsics": self.intrinsics(row["serial"])}
         if lab["has_hand"]:
@@ -327,7 +333,7 @@ class DexYCB(Source):
             arrays["obj_pose"] = lab["obj_pose"]
         extra_bytes = {}
         if "depth" in extras:
-            dpath = cam / f"aligned_depth_to_color_{row['frame']:06d}.png"
+            dpath = self._frame_file(row, "aligned_depth_to_color", "png")
             extra_bytes["depth"] = read_image(dpath, "depth")
         if "seg" in extras:
             if lab["seg"] is None or lab["seg"].shape != (IMAGE_SIZE[1], IMAGE_SIZE[0]):

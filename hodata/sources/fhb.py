@@ -293,13 +293,19 @@ class FHB(Source):
         return paths
 
     # --- reading --------------------------------------------------------------
+    def _colour_path(self, row) -> Path:
+        return self._seq_dir("Video_files", row) / "color" / f"color_{row['frame']:04d}.jpeg"
+
+    def input_files(self, row, extras=()) -> list[Path]:
+        return [self._colour_path(row)]
+
     def read(self, row, extras=()) -> schema.Sample:
         j3 = self.skeleton(row)
         pose = self.object_pose(row)
         arrays = {"intrinsics": K_COLOUR, "joints3d": j3, "joints2d": geometry.project(j3, K_COLOUR)}
         if pose is not None:
             arrays["obj_pose"] = pose
-        img = self._seq_dir("Video_files", row) / "color" / f"color_{row['frame']:04d}.jpeg"
+        img = self._colour_path(row)
         image = read_image(img)
         return self.make_sample(row, img, IMAGE_SIZE, "the colour intrinsics are for 1920x1080 (use the "
                                 "full-resolution videos; --max-side downscales)",

@@ -232,8 +232,17 @@ class HO3D(Source):
         return {o: self.models_dir / o / "textured_simple.obj" for o in object_ids}
 
     # --- reading --------------------------------------------------------------
+    def _meta_path(self, row) -> Path:
+        return self.root / row["_folder"] / row["sequence"] / "meta" / f"{row['frame']:04d}.pkl"
+
+    def _image_path(self, row) -> Path:
+        return self.root / row["_folder"] / row["sequence"] / "rgb" / f"{row['frame']:04d}.{self.release.image_ext}"
+
+    def input_files(self, row, extras=()) -> list[Path]:
+        return [self._meta_path(row), self._image_path(row)]
+
     def load_meta(self, row) -> tuple[dict, Path]:
-        path = self.root / row["_folder"] / row["sequence"] / "meta" / f"{row['frame']:04d}.pkl"
+        path = self._meta_path(row)
         return load_pickle_dict(path), path
 
     def read(self, row, extras=()) -> schema.Sample:
@@ -281,7 +290,7 @@ class HO3D(Source):
             if "hand_vert_contact" in self.optional_arrays and meta.get("handVertContact") is not None:
                 arrays["hand_vert_contact"] = checked_array(meta, "handVertContact", [(778,), (778, 1)],
                                                             path).reshape(778)
-        img_path = self.root / folder / row["sequence"] / "rgb" / f"{row['frame']:04d}.{self.release.image_ext}"
+        img_path = self._image_path(row)
         image = read_image(img_path)
         return self.make_sample(row, img_path, IMAGE_SIZE,
                                 f"expected {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} (HO-3D {self.release.version})",

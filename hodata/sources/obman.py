@@ -164,6 +164,12 @@ class ObMan(Source):
         return paths
 
     # --- reading --------------------------------------------------------------
+    def input_files(self, row, extras=()) -> list[Path]:
+        return [self._meta_path(row["_split"], row["sample_id"]), self._rgb_path(row["_split"], row["sample_id"])]
+
+    def _rgb_path(self, split: str, sid: str) -> Path:
+        return self.root / split / "rgb" / f"{sid}.jpg"
+
     def read(self, row, extras=()) -> schema.Sample:
         split, sid = row["_split"], row["sample_id"]
         path = self._meta_path(split, sid)
@@ -202,7 +208,7 @@ class ObMan(Source):
             pca = np.asarray(meta["pca_pose"], dtype=np.float64).reshape(-1)
             if pca.shape == (45,) and np.isfinite(pca).all():
                 extra["pca_pose"] = [float(x) for x in pca]
-        img_path = self.root / split / "rgb" / f"{sid}.jpg"
+        img_path = self._rgb_path(split, sid)
         image = read_image(img_path)
         extra_bytes = {}
         if "depth" in extras:

@@ -36,7 +36,7 @@ def read_file(path: Path, what: str = "file") -> bytes:
 def read_image(path: Path, what: str = "image") -> bytes:
     """The file's bytes (passed through unchanged into the shard), checked to be what its name
     says (JPEG bytes in a .jpg, PNG in a .png: an output keeps one image extension) and to
-    decode — at 1/8 scale, which for JPEG skips most of the work."""
+    decode (``images.check_decodes``)."""
     data = read_file(path, what)
     want = _SUFFIX_FORMAT.get(Path(path).suffix.lower())
     got = images.probe(data)[0]  # empty, unknown and truncated files first: their reasons are precise
