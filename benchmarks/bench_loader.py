@@ -16,9 +16,13 @@ F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
     OpenCV (the decoder of the webdataset peer) and with simplejpeg (hodata's full-size
     decoder: the same pixels, faster);
 (d) a plain webdataset pipeline over the same shards doing the same work: cv2 decode of the
-    full JPEG, the 2.2 x joint-box crop to the crop size, the arrays as numpy.
+    full JPEG, the 2.2 x joint-box crop to the crop size, the arrays as numpy;
+(e) litdata (when importable) streaming the same members, written once into its own chunks by
+    its optimize(), with the same per-sample work as (d). mosaicml-streaming is not a peer here:
+    0.13 pins numpy < 2.2 and needs transformers < 5, which cannot sit beside this project's
+    numpy 2 and huggingface-hub 2 (datasets).
 
-(a), (b) and (d) use the same worker count and batch size, timed warm (files in the page cache;
+(a), (b), (d) and (e) use the same worker count and batch size, timed warm (files in the page cache;
 --repeats runs of each, interleaved with (c), medians) and cold (evicted with
 posix_fadvise(DONTNEED) first; one run), once with --workers and once with one worker (the
 per-worker figure without contention for the 2 cores). Rates are samples/s after the first
@@ -151,6 +155,20 @@ def main() -> int:
               .map(lambda s: plain_crop(s, a.crop)).batched(B, partial=False))
         return timed(torch.utils.data.DataLoader(ds, batch_size=None, num_workers=W), B)
 
+    litdata_dir = work / "litdata"
+    litdata = _litdata()
+    if litdata is not None and not (litdata_dir / "index.json").exists():
+        # The same members (JPEG bytes, every .npy) in litdata's chunks, written once.
+        litdata.optimize(fn=_shard_members, inputs=[str(p) for p in shard_files], output_dir=str(litdata_dir),
+                         chunk_bytes="64MB", num_workers=1)
+
+    def run_e(cold, W):
+        if cold:
+            evict([p for p in litdata_dir.iterdir() if p.is_file()])
+        ds = _litdata_crops(str(litdata_dir), a.crop)
+        return timed(torch.utils.data.DataLoader(ds, batch_size=B, num_workers=W, drop_last=True,
+                                                 collate_fn=_stack), B)
+
     jpegs = [p.read_bytes() for p in sorted(tree.glob("*/*/*/color_*.jpg"))][:2000]
 
     def run_c():
@@ -167,6 +185,29 @@ def main() -> int:
             simplejpeg.decode_jpeg(data, colorspace="BGR")
         return len(jpegs) / (time.perf_counter() - t)
 
+    # The crop rectangles of the same frames, for the region decoder's own rate (decode only).
+    from hodata import crops, schema
+    from hodata.tario import iter_tar_samples
+
+    region_jobs = []
+    for shard in shard_files:
+        for _, fields in iter_tar_samples(shard):
+            s = schema.decode(fields)
+            A, _, _ = crops.crop_transform(s, LoaderConfig(dirs=[], crop_size=a.crop), None)
+            box = crops._source_box(A, a.crop, s.width, s.height)
+            if box is not None:
+                region_jobs.append((s.image, box, (s.width, s.height)))
+            if len(region_jobs) >= len(jpegs):
+                break
+        if len(region_jobs) >= len(jpegs):
+            break
+
+    def run_c_region():
+        t = time.perf_counter()
+        for data, box, size in region_jobs:
+            images.decode_region(data, box, size)
+        return len(region_jobs) / (time.perf_counter() - t)
+
     from statistics import median
 
     from hodata import images
@@ -182,29 +223,41 @@ def main() -> int:
         for cold in (False, True):
             label = f"{'cold' if cold else 'warm'}, {workers} worker{'s' if workers > 1 else ''}"
             reps = 1 if cold else a.repeats
-            m: dict[str, list] = {k: [] for k in ("c", "cs", "a", "b", "b_whole", "d")}
+            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "d", "e")}
             for r in range(reps):  # interleaved, so the machine's drift hits every pipeline alike
                 m["c"].append(run_c())
                 m["cs"].append(run_c_simplejpeg())
+                if images.REGION_DECODE:
+                    m["cr"].append(run_c_region())
                 if r == 0:
                     m["a"].append(run_a(cold, workers))
                 m["b"].append(run_b(cold, workers))
                 m["b_whole"].append(run_b(cold, workers, region=False))
                 m["d"].append(run_d(cold, workers))
+                if litdata is not None:
+                    m["e"].append(run_e(cold, workers))
             c, cs = median(m["c"]), median(m["cs"])
-            run = {"workers": workers, "cold": cold, "decode_limit": c, "decode_limit_simplejpeg": cs}
-            for k in ("a", "b", "b_whole", "d"):
-                run[k + "_total"] = median(x[0] for x in m[k])
-                run[k + "_steady"] = median(x[1] for x in m[k])
+            cr = median(m["cr"]) if m["cr"] else None
+            run = {"workers": workers, "cold": cold, "decode_limit": c, "decode_limit_simplejpeg": cs,
+                   "region_decode_rate": cr}
+            for k in ("a", "b", "b_whole", "d", "e"):
+                if m[k]:
+                    run[k + "_total"] = median(x[0] for x in m[k])
+                    run[k + "_steady"] = median(x[1] for x in m[k])
             fa, fb, fbw, fd = (run[k + "_steady"] for k in ("a", "b", "b_whole", "d"))
             run.update(b_over_a=fb / fa, b_over_d=fb / fd, per_worker_b_over_c=fb / workers / c,
                        per_worker_b_over_c_simplejpeg=fb / workers / cs, region_gain=fb / fbw,
                        b_over_d_total=run["b_total"] / run["d_total"])
             res["runs"].append(run)
-            print(f"[{label}] (c) decode limit, 1 process: {c:6.0f}/s OpenCV, {cs:.0f}/s simplejpeg")
+            print(f"[{label}] (c) decode limit, 1 process: {c:6.0f}/s OpenCV, {cs:.0f}/s simplejpeg"
+                  + (f"; the crop rectangles alone (hodata's region decoder): {cr:.0f}/s" if cr else ""))
             print(f"[{label}] samples/s after the first batch (from the start):")
             print(f"[{label}]   (a) per-file loader          {fa:6.0f} ({run['a_total']:.0f})")
             print(f"[{label}]   (d) plain webdataset         {fd:6.0f} ({run['d_total']:.0f})")
+            if m["e"]:
+                fe = run["e_steady"]
+                run["b_over_e"] = fb / fe
+                print(f"[{label}]   (e) litdata                  {fe:6.0f} ({run['e_total']:.0f})   b/e {fb / fe:.2f}")
             print(f"[{label}]   (b) hodata, whole-image decode {fbw:4.0f} ({run['b_whole_total']:.0f})")
             print(f"[{label}]   (b) hodata stream loader     {fb:6.0f} ({run['b_total']:.0f})   b/a {fb / fa:.2f}   "
                   f"b/d {fb / fd:.2f} ({run['b_over_d_total']:.2f})   per-worker b/c {fb / workers / c:.2f} "
@@ -213,6 +266,41 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(res))
     return 0
+
+
+def _litdata():
+    """litdata when importable (a peer: not a hodata dependency). It needs torchvision, which does
+    not import beside every torch build; ``pip install --no-deps litdata lightning-utilities
+    tifffile obstore`` is enough for what this benchmark uses."""
+    try:
+        import litdata
+    except Exception:  # noqa: BLE001 - missing, or broken by its own dependencies
+        print("(e) litdata: not importable, skipped")
+        return None
+    return litdata
+
+
+def _shard_members(shard: str):
+    """litdata's optimize() function: one shard's samples as dicts of their raw members."""
+    from hodata.tario import iter_tar_samples
+
+    for _, fields in iter_tar_samples(shard):
+        yield {k: v for k, v in fields.items() if k == "rgb.jpg" or k.endswith(".npy")}
+
+
+def _litdata_crops(input_dir: str, crop_size: int):
+    """litdata's StreamingDataset with the plain pipeline's per-sample work (plain_crop)."""
+    from litdata import StreamingDataset
+
+    class Crops(StreamingDataset):
+        def __getitem__(self, index):
+            return plain_crop(super().__getitem__(index), crop_size)
+
+    return Crops(input_dir, shuffle=True, seed=0)
+
+
+def _stack(items: list[dict]) -> dict:
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
 
 def plain_crop(sample: dict, crop_size: int, crop_scale: float = 2.2) -> dict:

@@ -101,28 +101,38 @@ def check_one_release(outputs: list[Output]) -> None:
 
 # --- one sample: hodata.crops (numpy only) ---------------------------------------------
 def collate(items: list[dict]) -> dict:
-    """One batch from per-sample dicts: strings as lists, arrays stacked. Inside a worker every
-    array of the batch is a view of one shared-memory block, written in place: the batch then
-    crosses to the main process as one file descriptor and no copy (torch would otherwise move
-    each of the ~25 tensors to shared memory separately, copying the 6 MB image)."""
+    """One batch from per-sample dicts: strings as lists, arrays stacked. In a DataLoader worker
+    the arrays are written straight into shared memory — the image into a block of its own, all
+    the small arrays into a second — so a batch crosses to the main process as two file
+    descriptors and no copy (torch would move each of ~25 tensors to shared memory separately,
+    copying the 6 MB image again). ``StreamLoader`` gives the small arrays storage of their own
+    before yielding the batch, so a kept tensor never holds the others alive."""
     arrays = {k: np.asarray(v) for k, v in items[0].items() if not isinstance(v, str)}
     align = 64
-    offsets, total = {}, 0
+    layout, total = {}, 0
     for k, v in arrays.items():
-        offsets[k] = total
-        total += -(-len(items) * v.nbytes // align) * align
-    block = _batch_block(total)
+        if k != "image":
+            layout[k] = total
+            total += -(-len(items) * v.nbytes // align) * align
+    image = _batch_block(len(items) * arrays["image"].nbytes) if "image" in arrays else None
+    small = _batch_block(total) if total else None
     out = {}
     for k, v in items[0].items():
         if k not in arrays:
             out[k] = [it[k] for it in items]
             continue
         a = arrays[k]
+        block, offset = (image, 0) if k == "image" else (small, layout[k])
         dtype = torch.from_numpy(a.reshape(-1)[:0]).dtype
-        t = torch.empty(0, dtype=dtype).set_(block, offsets[k] // a.itemsize, (len(items), *a.shape))
+        t = torch.empty(0, dtype=dtype).set_(block, offset // a.itemsize, (len(items), *a.shape))
         np.stack([it[k] for it in items], out=t.numpy())
         out[k] = t
     return out
+
+
+def _own_storage(batch: dict) -> dict:
+    """The batch with every small tensor in storage of its own (see ``collate``)."""
+    return {k: (v.clone() if torch.is_tensor(v) and k != "image" else v) for k, v in batch.items()}
 
 
 def _batch_block(nbytes: int) -> torch.UntypedStorage:
@@ -321,7 +331,7 @@ class StreamLoader:
                 if bad_run >= min(MAX_CONSECUTIVE_BAD_SAMPLES, len(self.indices)):
                     raise UsageError(f"{', '.join(str(o.dir) for o in self.outputs)}: {bad_run} samples in a row "
                                      "could not be read or decoded (run hodata verify)")
-                yield batch
+                yield _own_storage(batch)
             return
         if self._it is None:
             self._it = iter(self._loader)
@@ -330,7 +340,7 @@ class StreamLoader:
         for _ in range(self.epoch_batches):
             batch = next(self._it)
             self.step += 1
-            yield batch
+            yield _own_storage(batch)
 
 
 def make_loader(cfg: LoaderConfig) -> StreamLoader:

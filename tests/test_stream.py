@@ -404,3 +404,28 @@ def test_batches_keep_the_documented_contract(outs):
             assert v.dtype == {"image": torch.uint8, "index": torch.int64, "bad_samples": torch.int64}.get(
                 k, torch.float32), k
             assert not torch.isnan(v.float()).any(), k
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_batches_hold_the_stacked_samples_in_storage_of_their_own(outs, workers):
+    """Batches are the samples stacked (compared with numpy's own stack of the per-sample
+    crops), and no two tensors share storage, whether the batch was made in a worker (shared
+    memory blocks) or in-process: keeping one tensor keeps nothing else alive."""
+    from hodata.output import Output
+    from hodata.stream import _EvalSamples
+
+    cfg = LoaderConfig(dirs=[outs / "s0-val"], batch_size=5, crop_size=48, object_points=20, num_workers=workers,
+                       mode="eval")
+    batch = next(iter(make_loader(cfg)))
+    tensors = {k: v for k, v in batch.items() if torch.is_tensor(v)}
+    ptrs = [v.untyped_storage().data_ptr() for v in tensors.values()]
+    assert len(set(ptrs)) == len(ptrs)
+    o = Output.open(outs / "s0-val")
+    keys = o.index(["key"]).column("key").to_pylist()[:5]
+    assert batch["key"] == keys
+    one = _EvalSamples([o], cfg)
+    items = [one[i] for i in range(5)]
+    for k, v in tensors.items():
+        if k in ("bad_samples",):
+            continue
+        np.testing.assert_array_equal(v.numpy(), np.stack([np.asarray(it[k]) for it in items]), err_msg=k)
