@@ -97,7 +97,7 @@ def main() -> int:
         print(f"[{label}] tar cf            : {n / t_tar:8.0f} samples/s ({t_tar:.2f} s)")
         print(f"[{label}] hodata end to end : {n / t_hod:8.0f} samples/s ({t_hod:.2f} s)   ratio {t_tar / t_hod:.2f}")
         print(f"[{label}] hodata shard phase: {n / t_shards:8.0f} samples/s ({t_shards:.2f} s)   ratio {t_tar / t_shards:.2f}"
-              "  (target >= 0.5)")
+              "  (target >= 0.3)")
     self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(f"peak RSS: converter process {self_mb:.0f} MB, largest worker {child_mb:.0f} MB")

@@ -161,6 +161,11 @@ def main() -> int:
         # The same members (JPEG bytes, every .npy) in litdata's chunks, written once.
         litdata.optimize(fn=_shard_members, inputs=[str(p) for p in shard_files], output_dir=str(litdata_dir),
                          chunk_bytes="64MB", num_workers=1)
+    if litdata is not None and platform.system() == "Linux":
+        import multiprocessing
+
+        # litdata switches the process-wide start method to spawn; every loader here uses Linux's fork
+        multiprocessing.set_start_method("fork", force=True)
 
     def run_e(cold, W):
         if cold:

@@ -1,4 +1,5 @@
-"""File checksums, read-ahead, the user's cache directory and atomic writes — one definition for every module."""
+"""File checksums, safe reads and read-ahead, the user's cache directory and atomic writes — one
+definition for every module."""
 
 from __future__ import annotations
 
@@ -19,16 +20,31 @@ def sha256_file(path) -> str:
     return h.hexdigest()
 
 
-def check_regular_file(path, max_bytes: int | None = None) -> int:
-    """The size of ``path`` if it is a regular file of at most ``max_bytes``; ValueError otherwise.
-    Checked before reading, so a FIFO cannot block a reader and a link to ``/dev/zero`` cannot
-    exhaust memory (FileNotFoundError passes through)."""
-    st = os.stat(path)
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{path} is not a regular file")
-    if max_bytes is not None and st.st_size > max_bytes:
-        raise ValueError(f"{path} is {st.st_size} bytes (more than {max_bytes})")
-    return st.st_size
+def read_regular_file(path, max_bytes: int | None = None) -> bytes:
+    """The bytes of ``path`` if it is a regular file of at most ``max_bytes``; ValueError
+    otherwise (FileNotFoundError passes through). The file is opened non-blocking and checked
+    on the open descriptor, so a FIFO cannot block, a link to ``/dev/zero`` cannot exhaust
+    memory and a file swapped after the check is never read. Reads are sized by the file, not
+    by ``max_bytes`` (a 256 MB read buffer costs ten times the read of a small file)."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{path} is not a regular file")
+        if max_bytes is not None and st.st_size > max_bytes:
+            raise ValueError(f"{path} is {st.st_size} bytes (more than {max_bytes})")
+        chunks, total = [], 0
+        while True:
+            block = os.read(fd, max(st.st_size - total, 0) + 1)  # one byte more finds the end
+            if not block:
+                break
+            chunks.append(block)
+            total += len(block)
+            if max_bytes is not None and total > max_bytes:
+                raise ValueError(f"{path} grew past {max_bytes} bytes while being read")
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    finally:
+        os.close(fd)
 
 
 def read_ahead(paths) -> None:

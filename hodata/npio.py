@@ -71,11 +71,9 @@ def read_npz(path, keys) -> dict[str, np.ndarray]:
 
     The file is read once and its zip directory parsed here (stored or deflated members, CRC
     checked): ``zipfile`` costs more than the decompression for these small label files."""
-    from hodata.files import check_regular_file
+    from hodata.files import read_regular_file
 
-    check_regular_file(path)
-    with open(path, "rb") as f:
-        data = f.read()
+    data = read_regular_file(path)
     try:
         members = _zip_members(data)
     except ValueError:

@@ -255,11 +255,11 @@ def loads(data: bytes, *, source: str = "pickle", stub_modules=(), extra=None):
 
 def load(path, *, stub_modules=(), extra=None):
     """Unpickle plain data from a file; errors name the file."""
-    from hodata.files import check_regular_file
+    from hodata.files import read_regular_file
 
     path = Path(path)
     try:
-        check_regular_file(path, MAX_PICKLE_BYTES)
+        data = read_regular_file(path, MAX_PICKLE_BYTES)
     except ValueError as e:
         raise pickle.UnpicklingError(str(e)) from None
-    return loads(path.read_bytes(), source=str(path), stub_modules=stub_modules, extra=extra)
+    return loads(data, source=str(path), stub_modules=stub_modules, extra=extra)

@@ -53,6 +53,12 @@ MUTATIONS = [
      "tests/test_stream.py"),
     ("reduced-centre", "hodata/crops.py", "T = np.array([[r, 0.0, (r - 1) / 2], [0.0, r, (r - 1) / 2], [0.0, 0.0, 1.0]])",
      "T = np.array([[r, 0.0, 0.0], [0.0, r, 0.0], [0.0, 0.0, 1.0]])", "tests/test_stream.py"),
+    ("region-offset", "hodata/crops.py", "A_region[:, 2] += A[:, :2] @ np.array([x, y], dtype=np.float64)",
+     "pass", "tests/test_stream.py::test_region_decoding_gives_the_full_decodes_crop"),
+    ("region-margin", "hodata/crops.py", "width: int, height: int, margin: int = 3):",
+     "width: int, height: int, margin: int = 0):", "tests/test_stream.py::test_region_decoding_gives_the_full_decodes_crop"),
+    ("multi-scan-unchecked", "hodata/images.py", "        if not multiple_scans:\n            return\n",
+     "        return\n", "tests/test_images.py"),
     ("unmirror", "model/scoring.py", "x = np.where(np.asarray(flipped, bool)[:, None, None], x * MIRROR, x)",
      "x = x", "tests/test_model_exchange.py::test_an_oracle_scores_zero_in_the_dexycb_evaluator_with_both_hands"),
     ("asso-saturates", "model/losses.py", "phi = torch.nn.functional.normalize(phi, dim=1)", "phi = phi * 10",
@@ -74,6 +80,8 @@ def run(name, rel, old, new, selection) -> bool | None:
         # hodata.model is the top-level model/ folder, mapped there by the (editable) install, which
         # points at the main checkout: make the scratch tree's own model/ the one its hodata finds.
         (tree / "hodata" / "model").symlink_to(tree / "model", target_is_directory=True)
+        for built in (ROOT / "hodata").glob("_jpegregion*.so"):  # the compiled decoder is not committed
+            shutil.copy2(built, tree / "hodata" / built.name)
         env = {**os.environ, "PYTHONPATH": str(tree)}
         p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
                             *selection.split()], cwd=tree, env=env, capture_output=True, text=True)

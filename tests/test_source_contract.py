@@ -169,3 +169,41 @@ def test_read_ahead_never_blocks_or_fails(tmp_path):
     t = time.monotonic()
     read_ahead([regular, fifo, link, tmp_path / "missing", tmp_path])
     assert time.monotonic() - t < 5
+
+
+def test_read_regular_file_refuses_what_could_block_or_exhaust(tmp_path):
+    import os
+
+    from hodata.files import read_regular_file
+
+    data = bytes(range(256)) * 1000
+    (tmp_path / "f").write_bytes(data)
+    assert read_regular_file(tmp_path / "f") == data and read_regular_file(tmp_path / "f", len(data)) == data
+    with pytest.raises(ValueError, match="more than 100"):
+        read_regular_file(tmp_path / "f", 100)
+    os.mkfifo(tmp_path / "fifo")
+    (tmp_path / "zero").symlink_to("/dev/zero")
+    for p in (tmp_path / "fifo", tmp_path / "zero", tmp_path):
+        with pytest.raises(ValueError, match="not a regular file"):
+            read_regular_file(p)
+    with pytest.raises(FileNotFoundError):
+        read_regular_file(tmp_path / "missing")
+
+
+def test_read_yaml_gives_safe_loads_objects_and_refuses_fifos(dex_tree, tmp_path):
+    """The libyaml-backed reader returns exactly what PyYAML's pure-Python safe_load returns, on
+    every YAML file of a generated DexYCB tree, and a FIFO in a YAML's place is refused."""
+    import os
+
+    import yaml
+
+    from hodata.errors import SampleError
+    from hodata.sources.reading import read_yaml
+
+    files = sorted(dex_tree.rglob("*.yml"))
+    assert len(files) > 100
+    for f in files:
+        assert read_yaml(f) == yaml.safe_load(f.read_text()), f
+    os.mkfifo(tmp_path / "meta.yml")
+    with pytest.raises(SampleError, match="not a regular file"):
+        read_yaml(tmp_path / "meta.yml")

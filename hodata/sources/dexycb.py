@@ -42,6 +42,7 @@ YCB_CLASSES = {
     18: "040_large_marker", 19: "051_large_clamp", 20: "052_extra_large_clamp", 21: "061_foam_brick",
 }
 SEQUENCES_PER_SUBJECT = 100
+_EYE3 = np.eye(3)
 IMAGE_SIZE = (640, 480)
 
 _ALL_SUBJECTS = tuple(range(10))
@@ -304,7 +305,8 @@ class DexYCB(Source):
         if np.any(py != 0):
             R = py[:, :3]
             # DexYCB poses are rigid (ObMan's rotation x scale is that dataset's own convention).
-            if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0):
+            # np.allclose(R @ R.T, I, atol=1e-4), without its overhead
+            if not ((np.abs(R @ R.T - _EYE3) <= 1e-4 + 1e-5 * _EYE3).all() and np.linalg.det(R) > 0):
                 raise SampleError(f"{path}: pose_y of the grasped object is not a rotation (scaled or sheared)")
             pose = geometry.rigid(R, py[:, 3])
         return {"pose_m": pose_m, "joints3d": j3, "joints2d": j2, "has_hand": has_hand, "has_2d": has_2d,

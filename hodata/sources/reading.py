@@ -11,7 +11,7 @@ import yaml
 
 from hodata import images, safe_pickle
 from hodata.errors import SampleError
-from hodata.files import check_regular_file
+from hodata.files import read_regular_file
 
 
 MAX_FILE_BYTES = 256 << 20  # no image or annotation file of these datasets comes near this
@@ -22,9 +22,7 @@ def read_file(path: Path, what: str = "file") -> bytes:
     """A regular file's bytes. A FIFO, a device (a link to /dev/zero) or a file over
     ``MAX_FILE_BYTES`` is refused before reading, so it can neither block nor exhaust memory."""
     try:
-        check_regular_file(path, MAX_FILE_BYTES)
-        with open(path, "rb") as f:
-            return f.read(MAX_FILE_BYTES + 1)
+        return read_regular_file(path, MAX_FILE_BYTES)
     except ValueError as e:
         raise SampleError(f"{what} {e}") from None
     except FileNotFoundError:
@@ -77,13 +75,19 @@ def checked_array(mapping: dict, key: str, shapes, where) -> np.ndarray:
     return a
 
 
+# The safe loader (plain data only), through libyaml when PyYAML has it: the same objects, parsed
+# several times faster (every DexYCB sequence and camera has its YAML file).
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path: Path) -> dict:
-    """A YAML mapping (safe loader: plain data only)."""
+    """A YAML mapping (safe loader: plain data only) from a regular file."""
     try:
-        with open(path) as f:
-            data = yaml.safe_load(f)
+        data = yaml.load(read_regular_file(path, MAX_FILE_BYTES), Loader=_YAML_LOADER)  # noqa: S506 - a safe loader
     except FileNotFoundError:
         raise SampleError(f"missing {path}") from None
+    except ValueError as e:  # not a regular file, or too large
+        raise SampleError(str(e)) from None
     except (OSError, yaml.YAMLError) as e:
         raise SampleError(f"unreadable {path} ({type(e).__name__})") from None
     if not isinstance(data, dict):
