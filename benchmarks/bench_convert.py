@@ -22,9 +22,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -98,9 +98,21 @@ def main() -> int:
         print(f"[{label}] hodata end to end : {n / t_hod:8.0f} samples/s ({t_hod:.2f} s)   ratio {t_tar / t_hod:.2f}")
         print(f"[{label}] hodata shard phase: {n / t_shards:8.0f} samples/s ({t_shards:.2f} s)   ratio {t_tar / t_shards:.2f}"
               "  (target >= 0.3)")
-    self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    print(f"peak RSS: converter process {self_mb:.0f} MB, largest worker {child_mb:.0f} MB")
+    # Peak memory of one conversion on its own: a fresh process that only converts (this one
+    # holds the benchmark's own file lists), its pool workers counted separately.
+    code = ("import json, resource, sys; from pathlib import Path; from hodata.sources.dexycb import DexYCB; "
+            "from hodata.conversion import ConvertOptions, convert; "
+            "convert(DexYCB(Path(sys.argv[1])), 's0-train', ConvertOptions(out=Path(sys.argv[2]), name='mem', "
+            "workers=int(sys.argv[3]), shard_size=int(sys.argv[4]), progress=False)); "
+            "print(json.dumps([resource.getrusage(w).ru_maxrss / 1024 for w in "
+            "(resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]))")
+    mem_out = work / "out-memory"
+    shutil.rmtree(mem_out, ignore_errors=True)
+    p = subprocess.run([sys.executable, "-c", code, str(tree), str(mem_out), str(a.workers), str(a.shard_size)],
+                       capture_output=True, text=True, check=True)
+    self_mb, child_mb = json.loads(p.stdout.strip().splitlines()[-1])
+    shutil.rmtree(mem_out, ignore_errors=True)
+    print(f"peak RSS of converting s0-train alone: converter process {self_mb:.0f} MB, largest worker {child_mb:.0f} MB")
     res.update(peak_rss_main_mb=self_mb, peak_rss_worker_mb=child_mb)
     if a.work is None:
         shutil.rmtree(work, ignore_errors=True)

@@ -15,6 +15,8 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from hodata import remote, schema
 from hodata.errors import UsageError
@@ -46,11 +48,21 @@ OPTIONAL_HISTOGRAMS = {
 WRIST_GRID = 20  # cells per side of the wrist-position heatmap
 
 
-def _load(out: Path) -> tuple[dict, dict]:
+def _load(out: Path) -> tuple[dict, pa.Table]:
+    """The manifest and the index as an Arrow table: columns stay columnar (numbers as numpy
+    arrays below), so the statistics of a 500,000-sample output need tens of MB, not a Python
+    object per value."""
     from hodata.output import Output
 
     o = Output.open(out, require_shards=False)
-    return o.manifest, o.index().to_pydict()
+    return o.manifest, o.index()
+
+
+def _numbers(table, name: str) -> np.ndarray:
+    """A column as float64, NaN where null (empty when the index lacks the column)."""
+    if name not in table.column_names:
+        return np.zeros(0)
+    return np.asarray(table.column(name).cast(pa.float64()).to_numpy(), dtype=np.float64)
 
 
 def _label(manifest: dict, out: Path) -> str:
@@ -58,16 +70,21 @@ def _label(manifest: dict, out: Path) -> str:
     return f"{manifest.get('dataset')}{version} {manifest.get('preset')}" if manifest.get("preset") else str(out)
 
 
-def _counts(values) -> dict[str, int]:
-    return dict(sorted(Counter("" if v is None else str(v) for v in values).items()))
+def _counts(column) -> dict[str, int]:
+    """Occurrences of each value of an Arrow column, by text (null as "")."""
+    if pa.types.is_string(column.type) or pa.types.is_large_string(column.type):
+        vc = pc.value_counts(column)
+        found = {("" if v is None else v): int(c) for v, c in zip(vc.field("values").to_pylist(),
+                                                                  vc.field("counts").to_pylist())}
+        return dict(sorted(found.items()))
+    return dict(sorted(Counter("" if v is None else str(v) for v in column.to_pylist()).items()))
 
 
 def _hist(values, edges) -> dict:
     """Counts in the bins; values outside the edges are counted as ``below`` / ``above`` (never
     folded into the end bins) and missing values (null, NaN) as ``missing``."""
-    values = list(values)
-    a = np.asarray([v for v in values if v is not None], dtype=np.float64)
-    a = a[np.isfinite(a)]
+    values = np.asarray(values, dtype=np.float64)  # None -> NaN
+    a = values[np.isfinite(values)]
     if edges is None:
         lo = min(0.0, float(a.min())) if len(a) else 0.0
         hi = float(a.max()) if len(a) else 1.0
@@ -84,8 +101,9 @@ def _hist(values, edges) -> dict:
 
 def output_stats(out: Path) -> dict:
     """Every number of one output's report."""
-    manifest, cols = _load(out)
-    n = len(cols.get("key", []))
+    manifest, table = _load(out)
+    cols = set(table.column_names)
+    n = table.num_rows if "key" in cols else 0
     if "id_columns" in manifest:
         typed = {**manifest["id_columns"], **manifest.get("index_columns", {})}
         id_cols = [c for c, t in typed.items() if t == "string"]
@@ -96,26 +114,30 @@ def output_stats(out: Path) -> dict:
     for c in ("object_id", "side"):
         if c in cols and c not in categorical:
             categorical.append(c)
-    counts = {c: _counts(cols[c]) for c in categorical}
-    flags = {f: (sum(bool(v) for v in cols[f]) / n if n else 0.0) for f in schema.FLAGS if f in cols}
+    counts = {c: _counts(table.column(c)) for c in categorical}
+    flags = {f: ((pc.sum(table.column(f)).as_py() or 0) / n if n else 0.0) for f in schema.FLAGS if f in cols}
     derived = {
-        "hand_obj_dist_mm": cols.get("hand_obj_dist_mm", []),
-        "wrist_z": cols.get("wrist_z", []),
-        "hand_box_px": [None if w is None or h is None else max(w, h)
-                        for w, h in zip(cols.get("hand_bbox_w", []), cols.get("hand_bbox_h", []))],
-        "joints_in_image": [v if has else None for v, has in zip(cols.get("joints_in_image", []),
-                                                                  cols.get("has_hand2d", []))],
-        "image_kb": [None if b is None else b / 1000.0 for b in cols.get("image_bytes", [])],
-        **{k: cols.get(k, []) for k in ("hand_azimuth_deg", "hand_elevation_deg", "palm_view_deg",
-                                        "finger_flexion_deg")},
+        "hand_obj_dist_mm": _numbers(table, "hand_obj_dist_mm"),
+        "wrist_z": _numbers(table, "wrist_z"),
+        "hand_box_px": np.maximum(_numbers(table, "hand_bbox_w"), _numbers(table, "hand_bbox_h")),  # NaN if either is
+        "joints_in_image": np.where(_numbers(table, "has_hand2d") == 1, _numbers(table, "joints_in_image"), np.nan)
+        if "joints_in_image" in cols and "has_hand2d" in cols else np.zeros(0),
+        "image_kb": _numbers(table, "image_bytes") / 1000.0,
+        **{k: _numbers(table, k) for k in ("hand_azimuth_deg", "hand_elevation_deg", "palm_view_deg",
+                                          "finger_flexion_deg")},
     }
     hists = {k: _hist(v, HISTOGRAMS[k][2]) for k, v in derived.items()}
-    hists.update({k: _hist(cols[k], edges) for k, (_, _, edges) in OPTIONAL_HISTOGRAMS.items() if k in cols})
+    hists.update({k: _hist(_numbers(table, k), edges) for k, (_, _, edges) in OPTIONAL_HISTOGRAMS.items()
+                  if k in cols})
     labels = manifest.get("id_labels", {})
     counts = {c: {labels.get(c, {}).get(k, k): v for k, v in vals.items()} for c, vals in counts.items()}
-    uv = [(u, v) for u, v in zip(cols.get("wrist_u", []), cols.get("wrist_v", [])) if u is not None and v is not None]
-    grid = np.histogram2d([v for _, v in uv], [u for u, _ in uv], bins=WRIST_GRID, range=[[0, 1], [0, 1]])[0] \
-        if uv else np.zeros((WRIST_GRID, WRIST_GRID))
+    u, v = _numbers(table, "wrist_u"), _numbers(table, "wrist_v")
+    if len(u) != len(v):  # one of the two columns missing
+        u = v = np.zeros(0)
+    both = ~(np.isnan(u) | np.isnan(v))
+    u, v = u[both], v[both]
+    grid = np.histogram2d(v, u, bins=WRIST_GRID, range=[[0, 1], [0, 1]])[0] \
+        if len(u) else np.zeros((WRIST_GRID, WRIST_GRID))
     contact = [f["params"]["contact_mm"] for f in manifest.get("filters", [])
                if isinstance(f.get("params"), dict) and "contact_mm" in f["params"]]
     notes = list(manifest.get("warnings", []))
@@ -131,8 +153,8 @@ def output_stats(out: Path) -> dict:
         "preset": manifest.get("preset"), "official_size": manifest.get("official_size"),
         "samples": n, "counts_summary": manifest.get("counts", {}), "funnel": manifest.get("filters", []),
         "counts": counts, "flags": flags, "histograms": hists, "notes": notes,
-        "wrist_uv": {"grid": grid.astype(int).tolist(), "n": len(uv), "outside": sum(
-            1 for u, v in uv if not (0 <= u <= 1 and 0 <= v <= 1))},
+        "wrist_uv": {"grid": grid.astype(int).tolist(), "n": int(len(u)),
+                     "outside": int((~((u >= 0) & (u <= 1) & (v >= 0) & (v <= 1))).sum())},
         "contact_mm": contact[0] if contact else None,
         "shards": {"count": len(shards), "samples": [s["samples"] for s in shards],
                    "bytes": [s["bytes"] for s in shards], "total_bytes": total_bytes,

@@ -90,6 +90,7 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
         if plan is None:
             plan = plan_mod.build(source, preset, cands, runner)
             plan_mod.save(plan_dir, plan, fp)
+        cands = None  # the plan table holds the candidates now; their Python lists would stay for the run
         if url:
             remote_out.upload_plan(out, url)
         timings["plan_s"] = time.time() - t0 - timings["objects_s"]
