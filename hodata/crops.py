@@ -119,11 +119,18 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     a = sample.arrays
     A, R, K_crop = crop_transform(sample, cfg, rng)
     S = cfg.crop_size
-    img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode,
-                                 S if cfg.region_decode else None, (sample.width, sample.height))
-    crop = cv2.warpAffine(img, A_img, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    on_device = getattr(cfg, "device_decode", False)
+    if on_device:  # hodata.device_crops decodes and warps where the batch goes; the same draws here
+        crop = None
+    else:
+        img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode,
+                                     S if cfg.region_decode else None, (sample.width, sample.height))
+        crop = cv2.warpAffine(img, A_img, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    jitter = NO_JITTER
     if rng is not None and cfg.color_jitter:
-        crop = _color_jitter(crop[..., ::-1], cfg.color_jitter, rng)[..., ::-1]
+        jitter = jitter_factors(cfg.color_jitter, rng)
+        if crop is not None:
+            crop = color_jitter(crop[..., ::-1], jitter)[..., ::-1]
 
     def cam(x):
         x = x.astype(np.float64)
@@ -161,7 +168,8 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     if flipped:
         # Mirror the camera: X -> (-x, y, z), image columns reversed, c_x -> (S - 1) - c_x; the
         # stored 3D targets still project exactly onto the mirrored crop.
-        crop = crop[:, ::-1]
+        if crop is not None:
+            crop = crop[:, ::-1]
         mirror = np.array([-1.0, 1.0, 1.0])
         j3, verts, obj_pts = j3 * mirror, verts * mirror, obj_pts * mirror
         K_crop = K_crop.copy()
@@ -175,10 +183,19 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
             mano_to_cam = np.diag([-1.0, 1.0, 1.0, 1.0]) @ mano_to_cam
 
     root = j3[0] if has_root else np.zeros(3)
-    return {
+    if on_device:
+        # the JPEG and the map from its pixels to the crop's (the mirror included), for to_device
+        A_crop = np.vstack([A, [0.0, 0.0, 1.0]])
+        if flipped:
+            A_crop = np.array([[-1.0, 0.0, S - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ A_crop
+        pixels = {"jpeg": sample.image, "crop_affine": A_crop[:2], "crop_jitter": np.asarray(jitter, np.float64),
+                  "crop_size": np.int64(S)}
+    else:
         # uint8 across the worker boundary and to the device (4x less to copy); to_device
         # normalises it where the model runs.
-        "image": _rgb_planes(crop),
+        pixels = {"image": _rgb_planes(crop)}
+    return {
+        **pixels,
         "K": z(K_crop), "joints3d": z(j3), "joints3d_rel": z(j3 - root if has_j3 else np.zeros((21, 3))),
         "root3d": z(root), "joints2d": z(j2), "hand_verts": z(verts), "obj_points": z(obj_pts),
         "mano_pose": z(a["mano_pose"]), "mano_betas": z(a["mano_betas"]), "mano_trans": z(a["mano_trans"]),
@@ -200,18 +217,31 @@ def _rgb_planes(bgr: np.ndarray) -> np.ndarray:
     return out
 
 
-def _color_jitter(rgb: np.ndarray, jitter, rng) -> np.ndarray:
+NO_JITTER = (1.0, 1.0, 1.0, 0.0)  # brightness, contrast and saturation factors, hue shift (OpenCV units)
+
+
+def jitter_factors(jitter, rng) -> tuple[float, float, float, float]:
+    """The colour-jitter draws of one sample (brightness, contrast, saturation factors and the
+    hue shift in OpenCV's half-degree units), in the order the stream has always drawn them."""
     b, c, s, h = jitter
+    bf, cf, sf = rng.uniform(1 - b, 1 + b), rng.uniform(1 - c, 1 + c), rng.uniform(1 - s, 1 + s)
+    shift = float(int(round(rng.uniform(-h, h) * 180))) if h else 0.0
+    return float(bf), float(cf), float(sf), shift
+
+
+def color_jitter(rgb: np.ndarray, factors) -> np.ndarray:
+    """uint8 RGB with the jitter ``factors`` applied: brightness, contrast about the image mean,
+    saturation about each pixel's grey, then the hue turned by ``shift`` half-degrees."""
+    bf, cf, sf, shift = factors
     x = rgb.astype(np.float32)
-    x *= rng.uniform(1 - b, 1 + b)
+    x *= bf
     mean = x.mean()
-    x = (x - mean) * rng.uniform(1 - c, 1 + c) + mean
+    x = (x - mean) * cf + mean
     grey = x.mean(axis=2, keepdims=True)
-    x = (x - grey) * rng.uniform(1 - s, 1 + s) + grey
+    x = (x - grey) * sf + grey
     x = np.clip(x, 0, 255).astype(np.uint8)
-    if h:
+    if shift:
         hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
-        shift = int(round(rng.uniform(-h, h) * 180))
-        hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + shift) % 180).astype(np.uint8)
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + int(shift)) % 180).astype(np.uint8)
         x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
     return x

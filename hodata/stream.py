@@ -73,6 +73,7 @@ class LoaderConfig:
     pin_memory: bool = False            # page-locked batches, for non-blocking copies to a GPU
     reduced_decode: bool = True         # JPEG decoded at 1/2, 1/4 or 1/8 when the crop shrinks it that much
     region_decode: bool = True          # JPEG decoded only over the crop's source rectangle (when built)
+    device_decode: bool = False         # JPEG decoded and cropped by to_device (nvJPEG on CUDA; CPU fallback)
     cache_dir: str | None = None        # remote outputs: local shard cache (default: the user's cache folder);
     cache_bytes: int | None = None      # its limit (default $HODATA_CACHE_BYTES or 50 GB, LRU); "off" / 0 in train
                                         # mode: shards streamed sequentially, nothing kept on disk
@@ -107,7 +108,7 @@ def collate(items: list[dict]) -> dict:
     descriptors and no copy (torch would move each of ~25 tensors to shared memory separately,
     copying the 6 MB image again). ``StreamLoader`` gives the small arrays storage of their own
     before yielding the batch, so a kept tensor never holds the others alive."""
-    arrays = {k: np.asarray(v) for k, v in items[0].items() if not isinstance(v, str)}
+    arrays = {k: np.asarray(v) for k, v in items[0].items() if not isinstance(v, (str, bytes))}
     align = 64
     layout, total = {}, 0
     for k, v in arrays.items():
@@ -353,6 +354,12 @@ def to_device(batch: dict, device, channels_last: bool = False) -> dict:
     (obman_train's normalisation) *on the device*, so the host never converts pixels."""
     device = torch.device(device)
     out = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    if "jpeg" in out:  # LoaderConfig(device_decode=True): decode and crop here
+        from hodata import device_crops
+
+        out["image"] = device_crops.crops(out, device)
+        for k in device_crops.KEYS:
+            out.pop(k)
     if "image" in out:
         img = out["image"]
         if img.dtype == torch.uint8:

@@ -49,7 +49,7 @@ STAGE_KEYS = {"epochs", "lr", "freeze_encoders"}
 # LoaderConfig fields a config may set (the rest are decided by the trainer).
 LOADER_KEYS = {"batch_size", "num_workers", "crop_size", "epoch_batches", "shuffle_buffer", "augment", "flip_left",
                "crop_scale", "center_jitter", "scale_sigma", "scale_clip", "rotation", "color_jitter",
-               "object_points", "pin_memory", "reduced_decode", "region_decode"}
+               "object_points", "pin_memory", "reduced_decode", "region_decode", "device_decode"}
 AMP_DTYPES = {None: None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 

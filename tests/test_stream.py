@@ -429,3 +429,51 @@ def test_batches_hold_the_stacked_samples_in_storage_of_their_own(outs, workers)
         if k in ("bad_samples",):
             continue
         np.testing.assert_array_equal(v.numpy(), np.stack([np.asarray(it[k]) for it in items]), err_msg=k)
+
+
+@pytest.mark.parametrize("side, jitter", [("right", ()), ("left", ()), ("right", (0.4, 0.4, 0.4, 0.0)),
+                                          ("right", (0.4, 0.4, 0.4, 0.1))])
+def test_device_decoding_gives_the_cpu_paths_crop(side, jitter):
+    """LoaderConfig(device_decode=True): the workers send the JPEG and the crop's affine, and
+    to_device decodes and warps (here on the CPU: the fallback the GPU path shares its maths with).
+    Targets are the CPU path's to the bit; pixels agree to a level or two (float bilinear against
+    OpenCV's 1/32-pixel fixed point; float HSV against OpenCV's 8-bit HSV for the hue turn); a
+    left hand is mirrored by the same affine."""
+    from dataclasses import replace
+
+    from hodata.stream import collate, to_device
+
+    rng = np.random.default_rng(7)
+    s = replace(_gradient_sample(rng, ".jpg", 0.5), side=side)
+    for trial in range(4):
+        # reduced_decode off: the device decodes at full size, so the CPU path must too to compare
+        kw = dict(dirs=[], rotation=0.5, crop_size=64, color_jitter=jitter, flip_left=True, reduced_decode=False)
+        cpu = process(s, None, LoaderConfig(**kw), np.random.default_rng(trial), np.random.default_rng(1))
+        dev = process(s, None, LoaderConfig(**kw, device_decode=True), np.random.default_rng(trial),
+                      np.random.default_rng(1))
+        assert "image" not in dev and dev["jpeg"] == s.image
+        for k in ("K", "joints2d", "joints3d", "crop_rotation", "flipped"):
+            np.testing.assert_array_equal(dev[k], cpu[k])
+        a = to_device(collate([cpu]), "cpu")["image"][0]
+        b = to_device(collate([dev]), "cpu")
+        assert not set(b) & {"jpeg", "crop_affine", "crop_jitter", "crop_size"}
+        d = (b["image"][0] - a).abs() * 255
+        if jitter and jitter[3]:
+            assert d.mean() < 3 and (d > 12).float().mean() < 0.01, (d.mean(), d.max())
+        else:
+            assert d.mean() < 0.6 and d.max() <= 3.01, (d.mean(), d.max())
+
+
+def test_device_decoding_through_the_loader(outs):
+    """The same batches from the loader with and without device_decode (augmentation on, two
+    workers), once to_device has made the images."""
+    from hodata.stream import to_device
+
+    base = dict(dirs=[outs / "s0-val"], batch_size=4, crop_size=64, object_points=20, num_workers=2,
+                epoch_batches=2, shuffle_buffer=8, color_jitter=(0.3, 0.3, 0.3, 0.0), reduced_decode=False)
+    for cpu, dev in zip(make_loader(LoaderConfig(**base)), make_loader(LoaderConfig(**base, device_decode=True))):
+        assert cpu["key"] == dev["key"]
+        dev = to_device(dev, "cpu")
+        np.testing.assert_array_equal(dev["joints2d"].numpy(), cpu["joints2d"].numpy())
+        d = (dev["image"] - to_device(cpu, "cpu")["image"]).abs() * 255
+        assert d.mean() < 1.0, d.mean()
