@@ -40,6 +40,17 @@ static void region_ignore_warning(j_common_ptr cinfo, int level)
     (void)level;
 }
 
+/* A zeroed decompressor whose errors longjmp to err->jump (set by the caller) and whose warnings
+ * are ignored. */
+static void region_setup(struct jpeg_decompress_struct *cinfo, struct region_error *err)
+{
+    memset(cinfo, 0, sizeof(*cinfo));
+    cinfo->err = jpeg_std_error(&err->pub);
+    err->pub.error_exit = region_error_exit;
+    err->pub.emit_message = region_ignore_warning;
+    err->message[0] = '\0';
+}
+
 static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
 {
     (void)self;
@@ -63,11 +74,7 @@ static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
     JDIMENSION xoff = 0, cropped_width = 0;
     int rows = 0, out_w = 0, out_h = 0;
 
-    memset(&cinfo, 0, sizeof(cinfo));
-    cinfo.err = jpeg_std_error(&err.pub);
-    err.pub.error_exit = region_error_exit;
-    err.pub.emit_message = region_ignore_warning;
-    err.message[0] = '\0';
+    region_setup(&cinfo, &err);
     if (setjmp(err.jump)) {
         if (created)
             jpeg_destroy_decompress(&cinfo);
@@ -166,11 +173,7 @@ static PyObject *check_jpeg(PyObject *self, PyObject *args)
     unsigned int width = 0, height = 0;
     int multiple_scans = 0;
 
-    memset(&cinfo, 0, sizeof(cinfo));
-    cinfo.err = jpeg_std_error(&err.pub);
-    err.pub.error_exit = region_error_exit;
-    err.pub.emit_message = region_ignore_warning;
-    err.message[0] = '\0';
+    region_setup(&cinfo, &err);
     PyThreadState *state = PyEval_SaveThread();
     if (setjmp(err.jump)) {
         if (created)
