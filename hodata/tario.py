@@ -99,7 +99,7 @@ def _parse_header(hdr: bytes):
         size = int(hdr[124:136].strip(b" \0") or b"0", 8)
     except ValueError:
         raise TarFormatError("corrupt header (non-octal fields)") from None
-    if stored != sum(hdr[:148]) + 256 + sum(hdr[156:]):
+    if stored != sum(hdr) - sum(hdr[148:156]) + 256:  # the checksum field counts as 8 spaces
         raise TarFormatError("corrupt header (bad checksum)")
     kind = hdr[156:157]
     if kind in (b"x", b"g", b"L", b"K"):
