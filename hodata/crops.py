@@ -4,8 +4,10 @@ geometry can be used and tested without the training extra.
 ``process(sample, objects, cfg, rng, point_rng)`` takes any config with the crop fields of
 ``hodata.stream.LoaderConfig`` (``crop_size``, ``crop_scale``, ``center_jitter``, ``scale_sigma``,
 ``scale_clip``, ``rotation``, ``color_jitter``, ``flip_left``, ``object_points``,
-``reduced_decode``, ``region_decode``). The crop is exact: the stored 3D joints project with the returned K onto
-the returned 2D joints, and the pixels are the source warped by K_crop·R·K⁻¹.
+``reduced_decode``, ``region_decode``; ``device_decode`` optional). The crop is exact: the stored
+3D joints project with the returned K onto the returned 2D joints, and the pixels are the source
+warped by K_crop·R·K⁻¹. With ``device_decode`` the pixels are left to ``hodata.device_crops``:
+the sample carries the JPEG and that warp instead.
 """
 
 from __future__ import annotations
