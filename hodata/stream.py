@@ -142,7 +142,7 @@ def _batch_block(nbytes: int) -> torch.UntypedStorage:
         return torch.UntypedStorage(nbytes)
     try:  # what torch's default_collate does in workers: allocate in shared memory, no copy later
         return torch.UntypedStorage._new_shared(nbytes)
-    except AttributeError:  # pragma: no cover - a torch without it: one move, still one descriptor
+    except Exception:  # noqa: BLE001 # pragma: no cover - a torch without that private call: one move, one fd
         return torch.UntypedStorage(nbytes).share_memory_()
 
 
