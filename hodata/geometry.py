@@ -32,11 +32,12 @@ def similarity_scale(T) -> float:
     return float(np.cbrt(np.linalg.det(np.asarray(T, dtype=np.float64)[:3, :3])))
 
 
-def invert_similarity(T) -> np.ndarray:
-    """Inverse of a 4x4 whose 3x3 block is s * rotation: (1/s^2) R^T, exact for rigid poses too."""
+def invert_similarity(T, scale: float | None = None) -> np.ndarray:
+    """Inverse of a 4x4 whose 3x3 block is s * rotation: (1/s^2) R^T, exact for rigid poses too.
+    ``scale``: s when the caller has it already (``similarity_scale(T)``)."""
     T = np.asarray(T, dtype=np.float64)
     A = T[:3, :3]
-    s2 = similarity_scale(T) ** 2
+    s2 = (similarity_scale(T) if scale is None else scale) ** 2
     Ai = A.T / s2
     return rigid(Ai, -Ai @ T[:3, 3])
 

@@ -115,11 +115,8 @@ class ObjectTable:
             from scipy.spatial import cKDTree
 
             tree = self._trees[object_id] = cKDTree(self.get(object_id)[0])
-        # invert_similarity and transform_points, inlined: the same operations, one scale
-        T = np.asarray(pose, dtype=np.float64)
-        s = geometry.similarity_scale(T)
-        Ai = T[:3, :3].T / s ** 2
-        local = np.asarray(points, dtype=np.float64) @ Ai.T + -Ai @ T[:3, 3]
+        s = geometry.similarity_scale(pose)
+        local = geometry.transform_points(geometry.invert_similarity(pose, s), points)
         d, _ = tree.query(local, k=1)
         return float(np.min(d)) * s
 
