@@ -91,7 +91,7 @@ def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True, out_size: 
     the decoded size — is unchanged. PNG is always decoded in full (OpenCV's reduced PNG read
     subsamples without filtering)."""
     scale = math.sqrt(abs(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]))  # crop pixels per source pixel
-    is_jpeg = data[:3] == b"\xff\xd8\xff"
+    is_jpeg = images.is_jpeg(data)
     r = 1
     if reduced and is_jpeg:
         for cand in (8, 4, 2):
@@ -195,7 +195,7 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     else:
         # uint8 across the worker boundary and to the device (4x less to copy); to_device
         # normalises it where the model runs.
-        pixels = {"image": _rgb_planes(crop)}
+        pixels = {"image": rgb_planes(crop)}
     return {
         **pixels,
         "K": z(K_crop), "joints3d": z(j3), "joints3d_rel": z(j3 - root if has_j3 else np.zeros((21, 3))),
@@ -211,7 +211,7 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     }
 
 
-def _rgb_planes(bgr: np.ndarray) -> np.ndarray:
+def rgb_planes(bgr: np.ndarray) -> np.ndarray:
     """BGR (H, W, 3) -> RGB (3, H, W), contiguous: cv2.split writes straight into the planes
     (4x faster than numpy's strided copy)."""
     out = np.empty((3, *bgr.shape[:2]), np.uint8)

@@ -18,8 +18,10 @@ Returned images are float RGB − 0.5, like ``to_device``'s normalisation of uin
 
 from __future__ import annotations
 
-import numpy as np
+import cv2
 import torch
+
+from hodata import crops, images
 
 KEYS = ("jpeg", "crop_affine", "crop_jitter", "crop_size")
 
@@ -36,17 +38,9 @@ def decode(jpegs: list[bytes], device: torch.device) -> list[torch.Tensor]:
     """(3, H, W) uint8 RGB tensors on ``device``: nvJPEG for JPEG batches on CUDA when torchvision
     can do it, hodata's CPU decoder for everything else."""
     nv = _torchvision_decode() if device.type == "cuda" else None
-    if nv is not None and all(d[:3] == b"\xff\xd8\xff" for d in jpegs):
+    if nv is not None and all(images.is_jpeg(d) for d in jpegs):
         return list(nv([torch.frombuffer(bytearray(d), dtype=torch.uint8) for d in jpegs], device))
-    import cv2
-
-    from hodata import images
-
-    out = []
-    for d in jpegs:
-        bgr = images.decode(d, cv2.IMREAD_COLOR)
-        out.append(torch.from_numpy(np.ascontiguousarray(bgr[..., ::-1].transpose(2, 0, 1))).to(device))
-    return out
+    return [torch.from_numpy(crops.rgb_planes(images.decode(d, cv2.IMREAD_COLOR))).to(device) for d in jpegs]
 
 
 def warp(image: torch.Tensor, affine: torch.Tensor, size: int) -> torch.Tensor:
@@ -90,14 +84,15 @@ def _turn_hue(rgb: torch.Tensor, degrees: float) -> torch.Tensor:
     return (v - c * torch.clamp(torch.minimum(k, 4 - k), 0, 1)).round()
 
 
-def crops(batch: dict, device: torch.device) -> torch.Tensor:
+def batch_crops(batch: dict, device: torch.device) -> torch.Tensor:
     """(B, 3, S, S) float RGB − 0.5 on ``device`` from a batch made with ``device_decode``."""
-    images = decode(batch["jpeg"], device)
+    decoded = decode(batch["jpeg"], device)
     size = int(batch["crop_size"][0])
     out = []
-    for img, A, f in zip(images, batch["crop_affine"], batch["crop_jitter"]):
+    for img, A, f in zip(decoded, batch["crop_affine"], batch["crop_jitter"]):
         crop = warp(img, A.to(device), size).round().clamp(0, 255)  # as cv2 rounds to uint8
-        if not torch.equal(f.cpu(), torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=f.dtype)):
-            crop = jitter(crop, f.tolist())
+        factors = tuple(f.tolist())
+        if factors != crops.NO_JITTER:
+            crop = jitter(crop, factors)
         out.append(crop)
     return torch.stack(out).div_(255.0).sub_(0.5)

@@ -21,9 +21,14 @@ _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
+def is_jpeg(data: bytes) -> bool:
+    """Whether the bytes start with a JPEG's magic (SOI and the next marker's 0xFF)."""
+    return data[:3] == b"\xff\xd8\xff"
+
+
 def image_format(data: bytes) -> str:
     """'jpg' or 'png' from the magic bytes; SampleError otherwise."""
-    if data[:3] == b"\xff\xd8\xff":
+    if is_jpeg(data):
         return "jpg"
     if data[:8] == _PNG_SIG:
         return "png"
@@ -109,7 +114,7 @@ def check_decodes(data: bytes) -> None:
     decode (1/8 scale, grey). ``hodata verify`` decodes every image in full."""
     if len(data) == 0:
         raise SampleError("image file is empty")
-    if _jpegregion is not None and data[:3] == b"\xff\xd8\xff":
+    if _jpegregion is not None and is_jpeg(data):
         try:
             multiple_scans = _jpegregion.check_jpeg(data)[2]
         except ValueError as e:
@@ -161,7 +166,7 @@ def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, 
     lacks its neighbour there); every other pixel is the full decode's exactly. None where the
     region decoder is not built, the bytes are not a YCbCr/greyscale JPEG or do not decode:
     callers then decode in full (and ``decode`` gives the error)."""
-    if _jpegregion is None or data[:3] != b"\xff\xd8\xff":
+    if _jpegregion is None or not is_jpeg(data):
         return None
     try:
         buf, x, y, w, h = _jpegregion.decode_region(data, *box, size[0], size[1], denom)
@@ -174,7 +179,7 @@ def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """Decode image bytes as OpenCV does (BGR for colour; ``flags`` are OpenCV's read flags);
     SampleError if undecodable. A full-size JPEG read goes through libjpeg-turbo directly
     (simplejpeg) when it can: bit-identical to OpenCV's result (tests/test_images.py), faster."""
-    if simplejpeg is not None and data[:3] == b"\xff\xd8\xff":
+    if simplejpeg is not None and is_jpeg(data):
         arr = _decode_jpeg(data, flags)
         if arr is not None:
             return arr

@@ -357,7 +357,7 @@ def to_device(batch: dict, device, channels_last: bool = False) -> dict:
     if "jpeg" in out:  # LoaderConfig(device_decode=True): decode and crop here
         from hodata import device_crops
 
-        out["image"] = device_crops.crops(out, device)
+        out["image"] = device_crops.batch_crops(out, device)
         for k in device_crops.KEYS:
             out.pop(k)
     if "image" in out:
