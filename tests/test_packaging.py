@@ -49,14 +49,19 @@ def test_installed_copy_writes_cards_and_finds_the_demo_recipe(wheel, minus_val,
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
                    check=True, capture_output=True)
     env = {**os.environ, "PYTHONPATH": str(target)}
-    code = ("import hodata, hodata.cards, hodata.demo, hodata.model.train, json, sys;"
+    code = ("import hodata, hodata.cards, hodata.demo, hodata.images, hodata.model.train, json, sys;"
             "print(json.dumps([hodata.__file__, str(hodata.cards.cards_dir()), str(hodata.demo.RECIPE),"
-            " hodata.demo.RECIPE.is_file(), hodata.model.train.__file__]))")
+            " hodata.demo.RECIPE.is_file(), hodata.model.train.__file__,"
+            " hodata.images._jpegregion and hodata.images._jpegregion.__file__]))")
     p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     files = json.loads(p.stdout)
     assert all(str(f).startswith(str(target)) for f in (files[0], files[1], files[2], files[4])), files
     assert files[3] is True
+    from hodata import images
+
+    if images.REGION_DECODE:  # built here, so the wheel carries the region decoder and uses it
+        assert files[5] and files[5].startswith(str(target)), files[5]
     out = tmp_path / "copy"
     subprocess.run(["cp", "-r", str(minus_val), str(out)], check=True)
     (out / "README.md").unlink()
