@@ -116,8 +116,10 @@ def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True, out_size: 
 
 
 def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None,
-            point_rng: np.random.Generator) -> dict:
-    """One sample -> dict of numpy arrays (and strings) for the model."""
+            point_rng: np.random.Generator, image_out: np.ndarray | None = None) -> dict:
+    """One sample -> dict of numpy arrays (and strings) for the model. Given ``image_out``, a
+    (3, S, S) uint8 array (a batch's slot), the crop's RGB planes are written there and the dict
+    has no ``image``: the loader's workers crop straight into the batch they send."""
     a = sample.arrays
     A, R, K_crop = crop_transform(sample, cfg, rng)
     S = cfg.crop_size
@@ -195,7 +197,9 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     else:
         # uint8 across the worker boundary and to the device (4x less to copy); to_device
         # normalises it where the model runs.
-        pixels = {"image": rgb_planes(crop)}
+        pixels = {"image": rgb_planes(crop)} if image_out is None else {}
+        if image_out is not None:
+            rgb_planes(crop, image_out)
     return {
         **pixels,
         "K": z(K_crop), "joints3d": z(j3), "joints3d_rel": z(j3 - root if has_j3 else np.zeros((21, 3))),
@@ -211,10 +215,11 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     }
 
 
-def rgb_planes(bgr: np.ndarray) -> np.ndarray:
-    """BGR (H, W, 3) -> RGB (3, H, W), contiguous: cv2.split writes straight into the planes
-    (4x faster than numpy's strided copy)."""
-    out = np.empty((3, *bgr.shape[:2]), np.uint8)
+def rgb_planes(bgr: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """BGR (H, W, 3) -> RGB (3, H, W), contiguous, in ``out`` when given: cv2.split writes
+    straight into the planes (4x faster than numpy's strided copy)."""
+    if out is None:
+        out = np.empty((3, *bgr.shape[:2]), np.uint8)
     cv2.split(bgr, [out[2], out[1], out[0]])
     return out
 

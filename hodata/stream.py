@@ -5,8 +5,9 @@ evaluation and resumption. Needs torch (``hodata[train]``).
 batches: dicts of tensors whose keys, shapes and frames are the contract in ``hodata.batch``
 (``image`` is (B, 3, S, S) **uint8** RGB; ``to_device`` moves a batch to the model's device and
 makes it float RGB − 0.5 there; masked values are 0, never NaN). The stream's stages (draw,
-mix, shuffle, skip, batch) are the plain generators of ``hodata.stages``; one sample's crop is
-``hodata.crops`` (numpy only); rank and world size come from ``hodata.ranks``.
+mix, shuffle, skip) are the plain generators of ``hodata.stages``; one sample's crop is
+``hodata.crops`` (numpy only), written by the workers straight into its batch's shared memory;
+rank and world size come from ``hodata.ranks``.
 
 * **train**: every rank draws shards with replacement from a generator seeded by (seed, rank,
   worker), shuffles *undecoded* samples in a buffer, decodes, augments (crop centre/scale/
@@ -101,13 +102,15 @@ def check_one_release(outputs: list[Output]) -> None:
 
 
 # --- one sample: hodata.crops (numpy only) ---------------------------------------------
-def collate(items: list[dict]) -> dict:
+def collate(items: list[dict], image: torch.Tensor | None = None) -> dict:
     """One batch from per-sample dicts: strings as lists, arrays stacked. In a DataLoader worker
     the arrays are written straight into shared memory — the image into a block of its own, all
     the small arrays into a second — so a batch crosses to the main process as two file
     descriptors and no copy (torch would move each of ~25 tensors to shared memory separately,
-    copying the 6 MB image again). ``StreamLoader`` gives the small arrays storage of their own
-    before yielding the batch, so a kept tensor never holds the others alive."""
+    copying the 6 MB image again). ``image``: the batch's images when the crops were already
+    written into it (``image_batch``; the items then have none). ``StreamLoader`` gives the
+    small arrays storage of their own before yielding the batch, so a kept tensor never holds
+    the others alive."""
     arrays = {k: np.asarray(v) for k, v in items[0].items() if not isinstance(v, (str, bytes))}
     align = 64
     layout, total = {}, 0
@@ -115,20 +118,36 @@ def collate(items: list[dict]) -> dict:
         if k != "image":
             layout[k] = total
             total += -(-len(items) * v.nbytes // align) * align
-    image = _batch_block(len(items) * arrays["image"].nbytes) if "image" in arrays else None
+    if "image" in arrays:
+        image = _batch_tensor(len(items), arrays["image"])
+        np.stack([it["image"] for it in items], out=image.numpy())
     small = _batch_block(total) if total else None
-    out = {}
+    out = {} if image is None else {"image": image}
     for k, v in items[0].items():
+        if k == "image":
+            continue
         if k not in arrays:
             out[k] = [it[k] for it in items]
             continue
         a = arrays[k]
-        block, offset = (image, 0) if k == "image" else (small, layout[k])
         dtype = torch.from_numpy(a.reshape(-1)[:0]).dtype
-        t = torch.empty(0, dtype=dtype).set_(block, offset // a.itemsize, (len(items), *a.shape))
+        t = torch.empty(0, dtype=dtype).set_(small, layout[k] // a.itemsize, (len(items), *a.shape))
         np.stack([it[k] for it in items], out=t.numpy())
         out[k] = t
     return out
+
+
+def image_batch(batch_size: int, crop_size: int) -> torch.Tensor:
+    """(B, 3, S, S) uint8 for a batch's crops, in shared memory in a DataLoader worker: the
+    workers write each crop into its slot (``process(..., image_out=)``), and the batch crosses
+    to the main process without another copy."""
+    return _batch_tensor(batch_size, np.empty((3, crop_size, crop_size), np.uint8))
+
+
+def _batch_tensor(n: int, like: np.ndarray) -> torch.Tensor:
+    """(n, *like.shape) of like's dtype in storage of its own (``_batch_block``)."""
+    dtype = torch.from_numpy(like.reshape(-1)[:0]).dtype
+    return torch.empty(0, dtype=dtype).set_(_batch_block(n * like.nbytes), 0, (n, *like.shape))
 
 
 def _own_storage(batch: dict) -> dict:
@@ -203,16 +222,22 @@ class _TrainStream(torch.utils.data.IterableDataset):
                 raise UsageError(f"{self.outputs[oi].dir}: {empty} shard draws in a row gave no readable sample; "
                                  "the output is damaged (run hodata verify)")
 
-    def _decoded(self, numbered, wid: int):
-        """Crops of (position, (output, (key, fields))) items; a sample that fails is skipped and
-        counted, and an output whose samples keep failing raises."""
+    def _batches(self, numbered, wid: int):
+        """Batches of crops of (position, (output, (key, fields))) items, each crop written into
+        its batch's image block. A sample that fails is skipped and counted, and an output whose
+        samples keep failing raises."""
         cfg = self.cfg
+        in_place = not getattr(cfg, "device_decode", False)
         failures = [0] * len(self.outputs)
+        items, image = [], None
         for n, (oi, (key, fields)) in numbered:
+            if in_place and image is None:
+                image = image_batch(cfg.batch_size, cfg.crop_size)
             rng = np.random.default_rng([cfg.seed, self.rank, wid, n]) if cfg.augment else None
             prng = np.random.default_rng([cfg.seed, self.rank, wid, n, 1])
             try:
-                item = process(schema.decode(fields), self.outputs[oi].objects(), cfg, rng, prng)
+                item = process(schema.decode(fields), self.outputs[oi].objects(), cfg, rng, prng,
+                               None if image is None else image[len(items)].numpy())
             except Exception as e:  # noqa: BLE001 - one bad sample never ends the epoch
                 _bad(self.bad, f"{self.outputs[oi].dir}:{key}", e)
                 failures[oi] += 1
@@ -221,12 +246,12 @@ class _TrainStream(torch.utils.data.IterableDataset):
                                      f"decoded (last: {key}: {type(e).__name__}: {e}); no batch can be made") from None
                 continue
             failures[oi] = 0
-            yield item
-
-    def _collate(self, items: list[dict]) -> dict:
-        out = collate(items)
-        out["bad_samples"] = torch.tensor(self.bad[0])
-        return out
+            items.append(item)
+            if len(items) == cfg.batch_size:
+                out = collate(items, image)
+                out["bad_samples"] = torch.tensor(self.bad[0])
+                yield out
+                items, image = [], None
 
     def __iter__(self):
         cfg = self.cfg
@@ -239,7 +264,7 @@ class _TrainStream(torch.utils.data.IterableDataset):
         # Resume: global batch g comes from worker g % nw (the DataLoader's round robin). Every
         # worker skips floor(S / nw) batches undecoded; the loader drops the remaining S % nw.
         numbered = stages.skip(shuffled, (cfg.start_step // nw) * cfg.batch_size)
-        yield from stages.batched(self._decoded(numbered, wid), cfg.batch_size, self._collate)
+        yield from self._batches(numbered, wid)
 
 
 class _EvalSamples(torch.utils.data.Dataset):

@@ -12,6 +12,7 @@ the loader.
 from __future__ import annotations
 
 import tarfile
+import zlib
 from pathlib import Path
 
 from hodata.errors import SampleError
@@ -88,27 +89,37 @@ class UnsupportedHeader(TarFormatError):
     """A valid header type the fast reader leaves to ``tarfile`` (PAX, GNU long names)."""
 
 
+_END_BLOCK = b"\0" * BLOCK
+_REGULAR = (b"0", b"\0", b"7")
+
+
+def _byte_sum(hdr: bytes) -> int:
+    """The sum of a header's 512 bytes, in C: adler32's low half is 1 + the byte sum modulo
+    65521, and 256 bytes sum to at most 65280, so over each half it is the exact sum (Python's
+    ``sum`` iterates the bytes one by one: a third of the reader's time per member)."""
+    view = memoryview(hdr)
+    return (zlib.adler32(view[:256]) & 0xFFFF) + (zlib.adler32(view[256:]) & 0xFFFF) - 2
+
+
 def _parse_header(hdr: bytes):
     """(name, size, kind) of one 512-byte ustar header, or None at the end-of-archive block."""
-    if hdr == b"\0" * BLOCK:
-        return None
     if len(hdr) < BLOCK:
         raise TarFormatError("unexpected end of data (truncated header or no end-of-archive marker)")
+    if hdr == _END_BLOCK:
+        return None
     try:
         stored = int(hdr[148:156].strip(b" \0") or b"0", 8)
         size = int(hdr[124:136].strip(b" \0") or b"0", 8)
     except ValueError:
         raise TarFormatError("corrupt header (non-octal fields)") from None
-    if stored != sum(hdr) - sum(hdr[148:156]) + 256:  # the checksum field counts as 8 spaces
+    if stored != _byte_sum(hdr) - sum(hdr[148:156]) + 256:  # the checksum field counts as 8 spaces
         raise TarFormatError("corrupt header (bad checksum)")
     kind = hdr[156:157]
     if kind in (b"x", b"g", b"L", b"K"):
         raise UnsupportedHeader(f"header type {kind!r}")
     name = hdr[:100].split(b"\0", 1)[0]
-    if hdr[257:262] == b"ustar":
-        prefix = hdr[345:500].split(b"\0", 1)[0]
-        if prefix:
-            name = prefix + b"/" + name
+    if hdr[257:262] == b"ustar" and hdr[345]:
+        name = hdr[345:500].split(b"\0", 1)[0] + b"/" + name
     return name.decode("utf-8"), size, kind
 
 
@@ -116,19 +127,19 @@ def iter_members(f):
     """(name, bytes) of the regular files of a ustar stream, in order — the reading counterpart
     of ``ShardTarWriter``, several times faster than ``tarfile`` at 12 small members per sample.
     Raises TarFormatError on a bad checksum or truncation, UnsupportedHeader on PAX/GNU headers."""
+    read = f.read
     while True:
-        parsed = _parse_header(f.read(BLOCK))
+        parsed = _parse_header(read(BLOCK))
         if parsed is None:
             return
         name, size, kind = parsed
-        data = f.read(size)
-        if len(data) < size:
-            raise TarFormatError("unexpected end of data (truncated member)")
         pad = -size % BLOCK
-        if pad and len(f.read(pad)) < pad:
-            raise TarFormatError("unexpected end of data (truncated padding)")
-        if kind in (b"0", b"\0", b"7"):
-            yield name, data
+        data = read(size + pad)  # the member and its padding in one read
+        if len(data) < size + pad:
+            raise TarFormatError("unexpected end of data (truncated member)" if len(data) < size
+                                 else "unexpected end of data (truncated padding)")
+        if kind in _REGULAR:
+            yield name, (data[:size] if pad else data)
 
 
 def split_member_name(name: str) -> tuple[str, str]:
@@ -157,7 +168,7 @@ def sample_offsets(path: Path) -> dict[str, dict[str, tuple[int, int]]]:
                 if off + size > size_on_disk:
                     break
                 f.seek(off + size + (-size % BLOCK))
-                if kind in (b"0", b"\0", b"7"):
+                if kind in _REGULAR:
                     key, field = split_member_name(name)
                     table.setdefault(key, {})[field] = (off, size)
     except UnsupportedHeader:
