@@ -117,10 +117,29 @@ def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True, out_size: 
 
 def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None,
             point_rng: np.random.Generator, image_out: np.ndarray | None = None) -> dict:
-    """One sample -> dict of numpy arrays (and strings) for the model. Given ``image_out``, a
-    (3, S, S) uint8 array (a batch's slot), the crop's RGB planes are written there and the dict
-    has no ``image``: the loader's workers crop straight into the batch they send."""
-    a = sample.arrays
+    """One sample -> dict of numpy arrays (and strings) for the model: ``crop_pixels`` and
+    ``batch_targets`` of a batch of one. Given ``image_out``, a (3, S, S) uint8 array, the crop's
+    RGB planes are written there and the dict has no ``image``."""
+    pixels = crop_pixels(sample, cfg, rng, image_out)
+    targets = batch_targets([sample], [pixels], [objects], cfg, [point_rng])
+    one = {k: v[0] for k, v in targets.items()}
+    return {**{k: v for k, v in pixels.items() if k in PIXEL_KEYS}, **one}
+
+
+# What crop_pixels passes on into a sample's dict: the crop, or (device_decode) what makes it.
+PIXEL_KEYS = ("image", "jpeg", "crop_affine", "crop_jitter", "crop_size")
+
+
+def crop_pixels(sample: schema.Sample, cfg, rng: np.random.Generator | None,
+                image_out: np.ndarray | None = None) -> dict:
+    """The per-sample half of ``process``: the crop's geometry and random draws, and its pixels.
+
+    Returns ``A`` (image -> crop affine), ``R``, ``K`` (the crop's intrinsics, mirrored where
+    ``flipped``), ``flipped``, and the pixels: ``image`` (3, S, S) uint8 RGB, or nothing when
+    they were written into ``image_out``; with ``cfg.device_decode`` instead ``jpeg``,
+    ``crop_affine`` (the map from its pixels to the crop's, the mirror included), ``crop_jitter``
+    and ``crop_size`` for ``hodata.device_crops``. The draws come from ``rng`` in a fixed order:
+    crop centre, scale, rotation, then colour jitter."""
     A, R, K_crop = crop_transform(sample, cfg, rng)
     S = cfg.crop_size
     on_device = getattr(cfg, "device_decode", False)
@@ -135,83 +154,107 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
         jitter = jitter_factors(cfg.color_jitter, rng)
         if crop is not None:
             crop = color_jitter(crop[..., ::-1], jitter)[..., ::-1]
-
-    def cam(x):
-        x = x.astype(np.float64)
-        return x @ R.T
-
-    j3 = cam(a["joints3d"])
-    has_j3 = bool(np.isfinite(j3).all())
-    has_root = bool(np.isfinite(j3[0]).all())
-    if has_j3:
-        q = j3 @ K_crop.T
-        j2 = q[:, :2] / q[:, 2:]
-    else:
-        j2 = a["joints2d"].astype(np.float64)
-        if np.isfinite(j2).all():
-            j2 = (np.c_[j2, np.ones(len(j2))] @ np.vstack([A, [0, 0, 1]]).T)[:, :2]
-    has_j2 = bool(np.isfinite(j2).all())
-    verts = cam(a["hand_verts"])
-    has_verts = bool(np.isfinite(verts).all())
-    obj_pts = np.zeros((cfg.object_points, 3))
-    has_obj = bool(sample.flags["has_obj_pose"] and objects is not None and sample.object_id in objects)
-    if has_obj:
-        pts = objects.get(sample.object_id)[2]
-        pick = point_rng.choice(len(pts), size=cfg.object_points, replace=len(pts) < cfg.object_points)
-        obj_pts = geometry.transform_points(a["obj_pose"], pts[pick]) @ R.T
-    mano_to_cam = a["mano_to_cam"].astype(np.float64)
-    if np.isfinite(mano_to_cam).all():
-        mano_to_cam = geometry.rigid(R, np.zeros(3)) @ mano_to_cam
-
-    def z(x):
-        x = np.array(x, dtype=np.float32)
-        x[np.isnan(x)] = 0.0
-        return x
-
     flipped = bool(cfg.flip_left and sample.side == "left")
     if flipped:
         # Mirror the camera: X -> (-x, y, z), image columns reversed, c_x -> (S - 1) - c_x; the
-        # stored 3D targets still project exactly onto the mirrored crop.
+        # stored 3D targets still project exactly onto the mirrored crop (batch_targets).
         if crop is not None:
             crop = crop[:, ::-1]
-        mirror = np.array([-1.0, 1.0, 1.0])
-        j3, verts, obj_pts = j3 * mirror, verts * mirror, obj_pts * mirror
         K_crop = K_crop.copy()
         K_crop[0, 2] = (S - 1) - K_crop[0, 2]
-        if has_j3:
-            q = j3 @ K_crop.T
-            j2 = q[:, :2] / q[:, 2:]
-        elif np.isfinite(j2).all():
-            j2 = j2 * [-1.0, 1.0] + [S - 1, 0.0]
-        if np.isfinite(mano_to_cam).all():
-            mano_to_cam = np.diag([-1.0, 1.0, 1.0, 1.0]) @ mano_to_cam
-
-    root = j3[0] if has_root else np.zeros(3)
+    out = {"A": A, "R": R, "K": K_crop, "flipped": flipped}
     if on_device:
-        # the JPEG and the map from its pixels to the crop's (the mirror included), for to_device
         A_crop = np.vstack([A, [0.0, 0.0, 1.0]])
         if flipped:
             A_crop = np.array([[-1.0, 0.0, S - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ A_crop
-        pixels = {"jpeg": sample.image, "crop_affine": A_crop[:2], "crop_jitter": np.asarray(jitter, np.float64),
-                  "crop_size": np.int64(S)}
-    else:
+        out.update(jpeg=sample.image, crop_affine=A_crop[:2], crop_jitter=np.asarray(jitter, np.float64),
+                   crop_size=np.int64(S))
+    elif image_out is None:
         # uint8 across the worker boundary and to the device (4x less to copy); to_device
         # normalises it where the model runs.
-        pixels = {"image": rgb_planes(crop)} if image_out is None else {}
-        if image_out is not None:
-            rgb_planes(crop, image_out)
+        out["image"] = rgb_planes(crop)
+    else:
+        rgb_planes(crop, image_out)
+    return out
+
+
+def _zeroed(x) -> np.ndarray:
+    """float32, NaN -> 0: a value a sample lacks is 0 in a batch (its mask says so)."""
+    x = np.array(x, dtype=np.float32)
+    x[np.isnan(x)] = 0.0
+    return x
+
+
+def batch_targets(samples: list, pixels: list[dict], objects: list, cfg, point_rngs: list) -> dict:
+    """The targets of B samples in their crops' frames, computed for the whole batch at once:
+    (B, ...) float32 arrays (NaN -> 0, with ``has_*`` masks) and lists of strings. ``pixels``:
+    each sample's ``crop_pixels``; ``objects``: each sample's object table (or None); the object
+    points are drawn from each sample's ``point_rngs`` entry."""
+    B, S, P = len(samples), cfg.crop_size, cfg.object_points
+    A = np.zeros((B, 3, 3))
+    A[:, :2] = [p["A"] for p in pixels]
+    A[:, 2, 2] = 1.0
+    R = np.stack([p["R"] for p in pixels])
+    RT = np.ascontiguousarray(R.transpose(0, 2, 1))  # numpy's stacked matmul is 2.5x faster on it
+    K = np.stack([p["K"] for p in pixels])
+    flipped = np.array([p["flipped"] for p in pixels])
+    mirror = np.where(flipped[:, None, None], np.array([-1.0, 1.0, 1.0]), 1.0)  # (B, 1, 3)
+
+    def stacked(name):
+        return np.stack([s.arrays[name] for s in samples], dtype=np.float64)
+
+    j3 = stacked("joints3d") @ RT
+    has_j3 = np.isfinite(j3).all(axis=(1, 2))
+    has_root = np.isfinite(j3[:, 0]).all(axis=1)
+    j3 = j3 * mirror
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = j3 @ K.transpose(0, 2, 1)
+        projected = q[..., :2] / q[..., 2:]
+    # Without 3D joints, the stored 2D joints (where all are finite) go through the crop's map.
+    j2 = stacked("joints2d")
+    j2_finite = np.isfinite(j2).all(axis=(1, 2))
+    moved = j2 @ A[:, :2, :2].transpose(0, 2, 1) + A[:, None, :2, 2]
+    moved = np.where(flipped[:, None, None], moved * [-1.0, 1.0] + [S - 1, 0.0], moved)
+    j2 = np.where(has_j3[:, None, None], projected, np.where(j2_finite[:, None, None], moved, j2))
+    verts = (stacked("hand_verts") @ RT) * mirror
+
+    obj_pts = np.zeros((B, P, 3))
+    has_obj = np.zeros(B, bool)
+    for i, (s, objs, rng) in enumerate(zip(samples, objects, point_rngs)):
+        pts = objs.get(s.object_id)[2] if s.flags["has_obj_pose"] and objs is not None and s.object_id in objs else ()
+        if len(pts):
+            pick = rng.choice(len(pts), size=P, replace=len(pts) < P)
+            obj_pts[i] = pts[pick]
+            has_obj[i] = True
+    if has_obj.any():
+        pose = stacked("obj_pose")[has_obj]
+        posed = obj_pts[has_obj] @ pose[:, :3, :3].transpose(0, 2, 1) + pose[:, None, :3, 3]
+        obj_pts[has_obj] = (posed @ RT[has_obj]) * mirror[has_obj]
+
+    mano_to_cam = stacked("mano_to_cam")
+    turn = np.zeros((B, 4, 4))
+    turn[:, :3, :3] = R * mirror.transpose(0, 2, 1)  # the rotation, then the mirror of the rows
+    turn[:, 3, 3] = 1.0
+    mano_to_cam = np.where(np.isfinite(mano_to_cam).all(axis=(1, 2))[:, None, None], turn @ mano_to_cam, mano_to_cam)
+
+    root = np.where(has_root[:, None], j3[:, 0], 0.0)
+    rel = np.where(has_j3[:, None, None], j3 - root[:, None], 0.0)
     return {
-        **pixels,
-        "K": z(K_crop), "joints3d": z(j3), "joints3d_rel": z(j3 - root if has_j3 else np.zeros((21, 3))),
-        "root3d": z(root), "joints2d": z(j2), "hand_verts": z(verts), "obj_points": z(obj_pts),
-        "mano_pose": z(a["mano_pose"]), "mano_betas": z(a["mano_betas"]), "mano_trans": z(a["mano_trans"]),
-        "mano_to_cam": z(mano_to_cam), "crop_rotation": z(R),
-        "has_hand3d": np.float32(has_j3), "has_root3d": np.float32(has_root), "has_hand2d": np.float32(has_j2),
-        "has_hand_verts": np.float32(has_verts), "has_obj_points": np.float32(has_obj),
-        "has_mano": np.float32(sample.flags["has_mano"]), "flipped": np.float32(flipped),
-        "key": sample.key, "dataset": sample.dataset, "object_id": sample.object_id,
-        "side": "right" if flipped else sample.side,
-        "mano_convention": sample.mano_convention,
+        "K": _zeroed(K), "joints3d": _zeroed(j3), "joints3d_rel": _zeroed(rel), "root3d": _zeroed(root),
+        "joints2d": _zeroed(j2), "hand_verts": _zeroed(verts), "obj_points": _zeroed(obj_pts),
+        "mano_pose": _zeroed(stacked("mano_pose")), "mano_betas": _zeroed(stacked("mano_betas")),
+        "mano_trans": _zeroed(stacked("mano_trans")), "mano_to_cam": _zeroed(mano_to_cam),
+        "crop_rotation": _zeroed(R),
+        "has_hand3d": has_j3.astype(np.float32), "has_root3d": has_root.astype(np.float32),
+        "has_hand2d": np.isfinite(j2).all(axis=(1, 2)).astype(np.float32),
+        "has_hand_verts": np.isfinite(verts).all(axis=(1, 2)).astype(np.float32),
+        "has_obj_points": has_obj.astype(np.float32),
+        "has_mano": np.array([s.flags["has_mano"] for s in samples], np.float32),
+        "flipped": flipped.astype(np.float32),
+        "key": [s.key for s in samples], "dataset": [s.dataset for s in samples],
+        "object_id": [s.object_id for s in samples],
+        "side": ["right" if f else s.side for s, f in zip(samples, flipped)],
+        "mano_convention": [s.mano_convention for s in samples],
     }
 
 

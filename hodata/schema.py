@@ -257,9 +257,12 @@ def decode(fields: dict[str, bytes]) -> Sample:
                 continue
             raise SampleError(f"{name}.npy missing")
         try:
-            arrays[name] = npio.npy_load(data)
+            a = arrays[name] = npio.npy_load(data)
         except Exception as e:  # noqa: BLE001 - any decoding failure is a bad sample
             raise SampleError(f"{name}.npy does not decode ({e})") from None
+        shape = ARRAY_SHAPES.get(name) or OPTIONAL_SHAPES[name]
+        if a.shape != shape or a.dtype != ARRAY_DTYPE:  # the loader stacks whole batches of these
+            raise SampleError(f"{name}.npy is {a.dtype}{a.shape}, expected {np.dtype(ARRAY_DTYPE)}{shape}")
     extras = {k: fields[v] for k, v in EXTRAS.items() if v in fields}
     s = Sample(key=meta["key"], dataset=meta["dataset"], image=image, ids=meta["ids"], side=meta["side"],
                object_id=meta["object_id"], arrays=arrays, mano_convention=meta["mano_convention"],

@@ -37,7 +37,8 @@ import numpy as np
 import torch
 
 from hodata import remote, schema, stages
-from hodata.crops import crop_transform, decode_for_crop, process  # noqa: F401 (re-exported)
+from hodata.crops import PIXEL_KEYS, batch_targets, crop_pixels, process
+from hodata.crops import crop_transform, decode_for_crop  # noqa: F401 (re-exported)
 from hodata.errors import UsageError
 from hodata.output import Output
 
@@ -111,36 +112,53 @@ def collate(items: list[dict], image: torch.Tensor | None = None) -> dict:
     written into it (``image_batch``; the items then have none). ``StreamLoader`` gives the
     small arrays storage of their own before yielding the batch, so a kept tensor never holds
     the others alive."""
-    arrays = {k: np.asarray(v) for k, v in items[0].items() if not isinstance(v, (str, bytes))}
+    first = items[0]
+    arrays = {k: np.asarray(v) for k, v in first.items() if k != "image" and not isinstance(v, (str, bytes))}
+    out = _small_tensors(arrays, len(items))
+    for k, t in out.items():
+        np.stack([it[k] for it in items], out=t.numpy())
+    if "image" in first:
+        image = _batch_tensor(len(items), first["image"])
+        np.stack([it["image"] for it in items], out=image.numpy())
+    if image is not None:
+        out["image"] = image
+    out.update({k: [it[k] for it in items] for k in first if k not in out})
+    return out
+
+
+def batch_of(arrays: dict, image: torch.Tensor | None = None) -> dict:
+    """A batch from whole-batch values (``crops.batch_targets``): (B, ...) arrays copied into one
+    block of shared memory (as ``collate``), lists kept; ``image`` the batch's crops."""
+    small = {k: v for k, v in arrays.items() if isinstance(v, np.ndarray)}
+    out = _small_tensors({k: v[0] for k, v in small.items()}, len(next(iter(arrays.values()))))
+    for k, t in out.items():
+        np.copyto(t.numpy(), small[k])
+    out.update({k: v for k, v in arrays.items() if k not in out})
+    if image is not None:
+        out["image"] = image
+    return out
+
+
+def _small_tensors(like: dict[str, np.ndarray], n: int) -> dict[str, torch.Tensor]:
+    """(n, *a.shape) tensors of each array's dtype, all in one block (``_batch_block``),
+    64-byte aligned."""
     align = 64
     layout, total = {}, 0
-    for k, v in arrays.items():
-        if k != "image":
-            layout[k] = total
-            total += -(-len(items) * v.nbytes // align) * align
-    if "image" in arrays:
-        image = _batch_tensor(len(items), arrays["image"])
-        np.stack([it["image"] for it in items], out=image.numpy())
-    small = _batch_block(total) if total else None
-    out = {} if image is None else {"image": image}
-    for k, v in items[0].items():
-        if k == "image":
-            continue
-        if k not in arrays:
-            out[k] = [it[k] for it in items]
-            continue
-        a = arrays[k]
-        dtype = torch.from_numpy(a.reshape(-1)[:0]).dtype
-        t = torch.empty(0, dtype=dtype).set_(small, layout[k] // a.itemsize, (len(items), *a.shape))
-        np.stack([it[k] for it in items], out=t.numpy())
-        out[k] = t
+    for k, v in like.items():
+        layout[k] = total
+        total += -(-n * v.nbytes // align) * align
+    block = _batch_block(total) if total else None
+    out = {}
+    for k, v in like.items():
+        dtype = torch.from_numpy(v.reshape(-1)[:0]).dtype
+        out[k] = torch.empty(0, dtype=dtype).set_(block, layout[k] // v.itemsize, (n, *v.shape))
     return out
 
 
 def image_batch(batch_size: int, crop_size: int) -> torch.Tensor:
     """(B, 3, S, S) uint8 for a batch's crops, in shared memory in a DataLoader worker: the
-    workers write each crop into its slot (``process(..., image_out=)``), and the batch crosses
-    to the main process without another copy."""
+    workers write each crop into its slot (``crop_pixels(..., image_out=)``), and the batch
+    crosses to the main process without another copy."""
     return _batch_tensor(batch_size, np.empty((3, crop_size, crop_size), np.uint8))
 
 
@@ -151,8 +169,12 @@ def _batch_tensor(n: int, like: np.ndarray) -> torch.Tensor:
 
 
 def _own_storage(batch: dict) -> dict:
-    """The batch with every small tensor in storage of its own (see ``collate``)."""
-    return {k: (v.clone() if torch.is_tensor(v) and k != "image" else v) for k, v in batch.items()}
+    """The batch with every small tensor in storage of its own (see ``collate``). numpy copies
+    them: ``Tensor.clone`` splits a copy this size across torch's intra-op threads, whose
+    spin-waiting then competes with the workers for the cores (measured: 12 ms of each batch,
+    on 2 cores, in the process that drives the GPU)."""
+    return {k: (torch.from_numpy(v.numpy().copy()) if torch.is_tensor(v) and k != "image" else v)
+            for k, v in batch.items()}
 
 
 def _batch_block(nbytes: int) -> torch.UntypedStorage:
@@ -223,21 +245,23 @@ class _TrainStream(torch.utils.data.IterableDataset):
                                  "the output is damaged (run hodata verify)")
 
     def _batches(self, numbered, wid: int):
-        """Batches of crops of (position, (output, (key, fields))) items, each crop written into
-        its batch's image block. A sample that fails is skipped and counted, and an output whose
-        samples keep failing raises."""
+        """Batches of crops of (position, (output, (key, fields))) items: each sample's pixels
+        are cropped into its slot of the batch's image block, and the targets are computed for
+        the whole batch at once (``crops.batch_targets``). A sample that fails is skipped and
+        counted, and an output whose samples keep failing raises."""
         cfg = self.cfg
         in_place = not getattr(cfg, "device_decode", False)
         failures = [0] * len(self.outputs)
-        items, image = [], None
+        image = None
+        samples, pixels, objects, point_rngs = [], [], [], []
         for n, (oi, (key, fields)) in numbered:
             if in_place and image is None:
                 image = image_batch(cfg.batch_size, cfg.crop_size)
+                slots = image.numpy()
             rng = np.random.default_rng([cfg.seed, self.rank, wid, n]) if cfg.augment else None
-            prng = np.random.default_rng([cfg.seed, self.rank, wid, n, 1])
             try:
-                item = process(schema.decode(fields), self.outputs[oi].objects(), cfg, rng, prng,
-                               None if image is None else image[len(items)].numpy())
+                sample = schema.decode(fields)
+                crop = crop_pixels(sample, cfg, rng, None if image is None else slots[len(samples)])
             except Exception as e:  # noqa: BLE001 - one bad sample never ends the epoch
                 _bad(self.bad, f"{self.outputs[oi].dir}:{key}", e)
                 failures[oi] += 1
@@ -246,12 +270,20 @@ class _TrainStream(torch.utils.data.IterableDataset):
                                      f"decoded (last: {key}: {type(e).__name__}: {e}); no batch can be made") from None
                 continue
             failures[oi] = 0
-            items.append(item)
-            if len(items) == cfg.batch_size:
-                out = collate(items, image)
+            samples.append(sample)
+            pixels.append(crop)
+            objects.append(self.outputs[oi].objects())
+            point_rngs.append(np.random.default_rng([cfg.seed, self.rank, wid, n, 1]))
+            if len(samples) == cfg.batch_size:
+                values = batch_targets(samples, pixels, objects, cfg, point_rngs)
+                for k in PIXEL_KEYS:  # device_decode: what to_device makes the crops from
+                    if k in pixels[0]:
+                        values[k] = [p[k] for p in pixels] if k == "jpeg" else np.stack([p[k] for p in pixels])
+                out = batch_of(values, image)
                 out["bad_samples"] = torch.tensor(self.bad[0])
                 yield out
-                items, image = [], None
+                image = None
+                samples, pixels, objects, point_rngs = [], [], [], []
 
     def __iter__(self):
         cfg = self.cfg
@@ -294,6 +326,12 @@ class _EvalSamples(torch.utils.data.Dataset):
             return None
 
 
+def _as_is(batch):
+    """The train stream's batches are made already; torch's default (``default_convert``) would
+    walk every one of them again (20 us a sample)."""
+    return batch
+
+
 def _collate_eval(items):
     good = [x for x in items if x is not None]
     out = collate(good) if good else {"index": torch.zeros(0, dtype=torch.int64), "key": []}
@@ -329,7 +367,7 @@ class StreamLoader:
             self.dataset = _TrainStream(self.outputs, cfg, self.rank, self.world)
             self._loader = torch.utils.data.DataLoader(self.dataset, batch_size=None, num_workers=cfg.num_workers,
                                                        persistent_workers=cfg.num_workers > 0,
-                                                       pin_memory=cfg.pin_memory)
+                                                       pin_memory=cfg.pin_memory, collate_fn=_as_is)
             self._it = None
             self.step = cfg.start_step
         else:

@@ -477,3 +477,78 @@ def test_device_decoding_through_the_loader(outs):
         np.testing.assert_array_equal(dev["joints2d"].numpy(), cpu["joints2d"].numpy())
         d = (dev["image"] - to_device(cpu, "cpu")["image"]).abs() * 255
         assert d.mean() < 1.0, d.mean()
+
+
+def test_batch_targets_equal_each_sample_alone(outs):
+    """The training workers compute targets for a whole batch at once (crops.batch_targets). A
+    batch mixing every case — left hands mirrored, 3D joints missing (2D joints moved by the
+    crop's affine instead), nothing annotated, no object pose, an object absent from the table,
+    another output's samples — equals each sample processed alone, row by row; and the rows
+    without 3D joints hold the stored 2D joints mapped by A, computed here by hand."""
+    from hodata.crops import batch_targets, crop_pixels
+    from hodata.output import Output
+
+    cfg = LoaderConfig(dirs=[], flip_left=True, rotation=0.7, object_points=50, crop_size=64)
+    samples, tables = [], []
+    for split in ("s0-val", "minus-val"):
+        o = Output.open(outs / split)
+        rows = o.index(["key", "side", "has_hand3d"]).to_pylist()
+        for side in ("right", "left"):
+            for r in [r for r in rows if r["side"] == side and r["has_hand3d"]][:3]:
+                samples.append(o.sample(r["key"]))
+                tables.append(o.objects())
+    lefts = [s for s in samples if s.side == "left"]
+    assert lefts and len(lefts) < len(samples)  # both sides in the batch
+    for no3d in (samples[1], samples[4]):  # a right and a left (mirrored) hand
+        no3d.arrays["joints3d"] = np.full((21, 3), np.nan, np.float32)
+        no3d.arrays["hand_verts"] = np.full((778, 3), np.nan, np.float32)
+    bare = samples[2]
+    for name in ("joints3d", "joints2d", "hand_verts", "mano_pose", "mano_to_cam", "obj_pose"):
+        bare.arrays[name] = np.full_like(bare.arrays[name], np.nan)
+    samples[3].object_id = "not-in-the-table"
+    for s in samples:
+        s.__dict__.pop("_flags", None)  # the arrays were changed after decoding
+    seeds = [(i, 7) for i in range(len(samples))]
+    pixels = [crop_pixels(s, cfg, np.random.default_rng(sd)) for s, sd in zip(samples, seeds)]
+    batch = batch_targets(samples, pixels, tables, cfg, [np.random.default_rng([*sd, 1]) for sd in seeds])
+    has3d = batch["has_hand3d"].tolist()
+    assert has3d == [float(s.flags["has_hand3d"]) for s in samples] and has3d[1] == has3d[2] == has3d[4] == 0
+    assert batch["flipped"].tolist() == [float(s.side == "left") for s in samples]
+    has_obj = batch["has_obj_points"].tolist()
+    assert has_obj == [float(s.flags["has_obj_pose"] and i != 3) for i, s in enumerate(samples)] and any(has_obj)
+    for i, (s, sd) in enumerate(zip(samples, seeds)):
+        alone = process(s, tables[i], cfg, np.random.default_rng(sd), np.random.default_rng([*sd, 1]))
+        np.testing.assert_array_equal(alone["image"], pixels[i]["image"])
+        for k, v in batch.items():
+            if isinstance(v, list):
+                assert v[i] == alone[k], k
+            else:
+                np.testing.assert_array_equal(v[i], alone[k], err_msg=f"{k} of sample {i}")
+    # Each row by hand: the stored values turned by R, then mirrored where flipped.
+    from hodata.geometry import rigid, transform_points
+
+    for i, s in enumerate(samples):
+        R, m = pixels[i]["R"], np.array([-1.0 if s.side == "left" else 1.0, 1.0, 1.0])
+        a = {k: v.astype(np.float64) for k, v in s.arrays.items()}
+        j3 = a["joints3d"] @ R.T * m
+        np.testing.assert_allclose(batch["joints3d"][i], np.nan_to_num(j3), atol=1e-6)
+        root = j3[0] if np.isfinite(j3[0]).all() else np.zeros(3)
+        np.testing.assert_allclose(batch["root3d"][i], root, atol=1e-6)
+        np.testing.assert_allclose(batch["joints3d_rel"][i], j3 - root if np.isfinite(j3).all() else 0, atol=1e-6)
+        if np.isfinite(a["mano_to_cam"]).all():
+            np.testing.assert_allclose(batch["mano_to_cam"][i], np.diag([*m, 1.0]) @ rigid(R, [0, 0, 0])
+                                       @ a["mano_to_cam"], atol=1e-6)
+        if has_obj[i]:
+            pts = tables[i].get(s.object_id)[2]
+            pick = np.random.default_rng([*seeds[i], 1]).choice(len(pts), size=50, replace=len(pts) < 50)
+            np.testing.assert_allclose(batch["obj_points"][i], transform_points(a["obj_pose"], pts[pick]) @ R.T * m,
+                                       atol=1e-6)
+        else:
+            assert not batch["obj_points"][i].any()
+    for i in (1, 4):
+        A = pixels[i]["A"].astype(np.float64)
+        j2 = samples[i].arrays["joints2d"].astype(np.float64) @ A[:, :2].T + A[:, 2]
+        if samples[i].side == "left":
+            j2[:, 0] = 63 - j2[:, 0]  # the mirror: u -> (S - 1) - u
+        np.testing.assert_allclose(batch["joints2d"][i], j2, atol=1e-3)
+    assert not batch["joints2d"][2].any() and batch["has_hand2d"][2] == 0
