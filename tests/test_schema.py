@@ -37,6 +37,21 @@ def test_encode_decode_round_trip():
     assert set(fields) == {"rgb.jpg", "meta.json"} | {f"{f.name}.npy" for f in schema.ARRAY_FIELDS}
 
 
+def test_decode_rejects_members_of_another_shape_or_dtype():
+    """A shard member that parses as .npy but is not the schema's array (another shape, another
+    dtype) is a bad sample, named, before the loader stacks a batch of it."""
+    from hodata import npio
+
+    s = schema_sample(joints3d=np.zeros((21, 3)) + [0, 0, 1], intrinsics=np.eye(3))
+    fields = schema.encode(s)
+    fields.pop("__key__")
+    for bad in (np.zeros((20, 3), np.float32), np.zeros((21, 3), np.float64), np.zeros((21, 3), np.complex64),
+                np.zeros(63, np.float32)):
+        with pytest.raises(SampleError, match=r"joints3d\.npy is .*expected float32\(21, 3\)"):
+            schema.decode({**fields, "joints3d.npy": npio.npy_bytes(bad)})
+    assert schema.decode(fields).arrays["joints3d"].shape == (21, 3)
+
+
 def test_root_only_joints_are_allowed_partial_nan_is_not():
     j = np.full((21, 3), np.nan)
     j[0] = [0.1, 0.0, 0.5]
