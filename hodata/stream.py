@@ -103,69 +103,78 @@ def check_one_release(outputs: list[Output]) -> None:
 
 
 # --- one sample: hodata.crops (numpy only) ---------------------------------------------
-def collate(items: list[dict], image: torch.Tensor | None = None) -> dict:
-    """One batch from per-sample dicts: strings as lists, arrays stacked. In a DataLoader worker
-    the arrays are written straight into shared memory — the image into a block of its own, all
-    the small arrays into a second — so a batch crosses to the main process as two file
-    descriptors and no copy (torch would move each of ~25 tensors to shared memory separately,
-    copying the 6 MB image again). ``image``: the batch's images when the crops were already
-    written into it (``image_batch``; the items then have none). ``StreamLoader`` gives the
-    small arrays storage of their own before yielding the batch, so a kept tensor never holds
-    the others alive."""
+def collate(items: list[dict], extra: dict | None = None) -> dict:
+    """One batch from per-sample dicts (the eval pass): strings as lists, arrays stacked, all of
+    them into one block (``_batch_block``: shared memory in a DataLoader worker), so a batch
+    crosses to the main process as one file descriptor and no copy (torch would move each of
+    ~25 tensors to shared memory separately, copying the 6 MB image again, each with a socket
+    handshake of its own). ``StreamLoader`` gives the small arrays storage of their own before
+    yielding the batch, so a kept tensor never holds the others alive. ``extra``: batch-level
+    arrays to put in the same block."""
     first = items[0]
-    arrays = {k: np.asarray(v) for k, v in first.items() if k != "image" and not isinstance(v, (str, bytes))}
-    out = _small_tensors(arrays, len(items))
+    arrays = {k: np.asarray(v) for k, v in first.items() if not isinstance(v, (str, bytes))}
+    specs = {k: ((len(items), *a.shape), a.dtype) for k, a in sorted(arrays.items(), key=lambda kv: kv[0] != "image")}
+    extra = {k: np.asarray(v) for k, v in (extra or {}).items()}
+    specs.update({k: (v.shape, v.dtype) for k, v in extra.items()})
+    out = _place(_batch_block(_end(specs)), 0, specs)
     for k, t in out.items():
-        np.stack([it[k] for it in items], out=t.numpy())
-    if "image" in first:
-        image = _batch_tensor(len(items), first["image"])
-        np.stack([it["image"] for it in items], out=image.numpy())
-    if image is not None:
-        out["image"] = image
+        if k in extra:
+            np.copyto(t.numpy(), extra[k])
+        else:
+            np.stack([it[k] for it in items], out=t.numpy())
     out.update({k: [it[k] for it in items] for k in first if k not in out})
     return out
 
 
-def batch_of(arrays: dict, image: torch.Tensor | None = None) -> dict:
-    """A batch from whole-batch values (``crops.batch_targets``): (B, ...) arrays copied into one
-    block of shared memory (as ``collate``), lists kept; ``image`` the batch's crops."""
-    small = {k: v for k, v in arrays.items() if isinstance(v, np.ndarray)}
-    out = _small_tensors({k: v[0] for k, v in small.items()}, len(next(iter(arrays.values()))))
+def batch_of(values: dict, image: torch.Tensor | None = None) -> dict:
+    """A batch from whole-batch values (``crops.batch_targets``): the arrays copied into the
+    spare room after ``image`` in its block (``image_batch(..., spare=)``), or into a block of
+    their own where it has too little; lists kept as they are."""
+    arrays = {k: v for k, v in values.items() if isinstance(v, np.ndarray)}
+    specs = {k: (v.shape, v.dtype) for k, v in arrays.items()}
+    if image is not None and _end(specs, image.nbytes) <= image.untyped_storage().nbytes():
+        block, start = image.untyped_storage(), image.nbytes
+    else:
+        block, start = _batch_block(_end(specs)), 0
+    out = _place(block, start, specs)
     for k, t in out.items():
-        np.copyto(t.numpy(), small[k])
-    out.update({k: v for k, v in arrays.items() if k not in out})
+        np.copyto(t.numpy(), arrays[k])
+    out.update({k: v for k, v in values.items() if k not in out})
     if image is not None:
         out["image"] = image
     return out
 
 
-def _small_tensors(like: dict[str, np.ndarray], n: int) -> dict[str, torch.Tensor]:
-    """(n, *a.shape) tensors of each array's dtype, all in one block (``_batch_block``),
-    64-byte aligned."""
-    align = 64
-    layout, total = {}, 0
-    for k, v in like.items():
-        layout[k] = total
-        total += -(-n * v.nbytes // align) * align
-    block = _batch_block(total) if total else None
+def image_batch(batch_size: int, crop_size: int, spare: int = 0) -> torch.Tensor:
+    """(B, 3, S, S) uint8 for a batch's crops, at the start of a block (``_batch_block``) with
+    ``spare`` bytes after it for the batch's other arrays (``batch_of``): the workers write each
+    crop into its slot (``crop_pixels(..., image_out=)``), and the batch crosses to the main
+    process as one block, without another copy."""
+    specs = {"image": ((batch_size, 3, crop_size, crop_size), np.uint8)}
+    return _place(_batch_block(_end(specs) + spare), 0, specs)["image"]
+
+
+_ALIGN = 64  # every array of a block starts on a cache line
+
+
+def _end(specs: dict[str, tuple[tuple, np.dtype]], start: int = 0) -> int:
+    """The byte after the last of ``specs``' arrays (name -> (shape, dtype)) laid out from ``start``."""
+    for shape, dtype in specs.values():
+        start = -(-start // _ALIGN) * _ALIGN + math.prod(shape) * np.dtype(dtype).itemsize
+    return start
+
+
+def _place(block: torch.UntypedStorage, start: int, specs: dict[str, tuple[tuple, np.dtype]]) -> dict:
+    """Tensors of ``specs`` (name -> (shape, dtype)) in ``block``, laid out from byte ``start``
+    (as ``_end`` counts)."""
     out = {}
-    for k, v in like.items():
-        dtype = torch.from_numpy(v.reshape(-1)[:0]).dtype
-        out[k] = torch.empty(0, dtype=dtype).set_(block, layout[k] // v.itemsize, (n, *v.shape))
+    for k, (shape, dtype) in specs.items():
+        start = -(-start // _ALIGN) * _ALIGN
+        dtype = np.dtype(dtype)
+        t = torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype)
+        out[k] = t.set_(block, start // dtype.itemsize, shape)
+        start += math.prod(shape) * dtype.itemsize
     return out
-
-
-def image_batch(batch_size: int, crop_size: int) -> torch.Tensor:
-    """(B, 3, S, S) uint8 for a batch's crops, in shared memory in a DataLoader worker: the
-    workers write each crop into its slot (``crop_pixels(..., image_out=)``), and the batch
-    crosses to the main process without another copy."""
-    return _batch_tensor(batch_size, np.empty((3, crop_size, crop_size), np.uint8))
-
-
-def _batch_tensor(n: int, like: np.ndarray) -> torch.Tensor:
-    """(n, *like.shape) of like's dtype in storage of its own (``_batch_block``)."""
-    dtype = torch.from_numpy(like.reshape(-1)[:0]).dtype
-    return torch.empty(0, dtype=dtype).set_(_batch_block(n * like.nbytes), 0, (n, *like.shape))
 
 
 def _own_storage(batch: dict) -> dict:
@@ -252,11 +261,12 @@ class _TrainStream(torch.utils.data.IterableDataset):
         cfg = self.cfg
         in_place = not getattr(cfg, "device_decode", False)
         failures = [0] * len(self.outputs)
-        image = None
+        image, spare = None, 0
         samples, pixels, objects, point_rngs = [], [], [], []
         for n, (oi, (key, fields)) in numbered:
             if in_place and image is None:
-                image = image_batch(cfg.batch_size, cfg.crop_size)
+                # with room for the other arrays (as large as the last batch's): one block a batch
+                image = image_batch(cfg.batch_size, cfg.crop_size, spare)
                 slots = image.numpy()
             rng = np.random.default_rng([cfg.seed, self.rank, wid, n]) if cfg.augment else None
             try:
@@ -279,8 +289,11 @@ class _TrainStream(torch.utils.data.IterableDataset):
                 for k in PIXEL_KEYS:  # device_decode: what to_device makes the crops from
                     if k in pixels[0]:
                         values[k] = [p[k] for p in pixels] if k == "jpeg" else np.stack([p[k] for p in pixels])
+                values["bad_samples"] = np.array(self.bad[0], np.int64)
                 out = batch_of(values, image)
-                out["bad_samples"] = torch.tensor(self.bad[0])
+                if image is not None:
+                    spare = _end({k: (v.shape, v.dtype) for k, v in values.items() if isinstance(v, np.ndarray)},
+                                 image.nbytes) - image.nbytes
                 yield out
                 image = None
                 samples, pixels, objects, point_rngs = [], [], [], []
@@ -334,9 +347,10 @@ def _as_is(batch):
 
 def _collate_eval(items):
     good = [x for x in items if x is not None]
-    out = collate(good) if good else {"index": torch.zeros(0, dtype=torch.int64), "key": []}
-    out["bad_samples"] = torch.tensor(len(items) - len(good))
-    return out
+    bad = np.array(len(items) - len(good), np.int64)
+    if not good:
+        return {"index": torch.zeros(0, dtype=torch.int64), "key": [], "bad_samples": torch.from_numpy(bad)}
+    return collate(good, {"bad_samples": bad})
 
 
 class StreamLoader:
