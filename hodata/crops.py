@@ -8,6 +8,11 @@ geometry can be used and tested without the training extra.
 3D joints project with the returned K onto the returned 2D joints, and the pixels are the source
 warped by K_crop·R·K⁻¹. With ``device_decode`` the pixels are left to ``hodata.device_crops``:
 the sample carries the JPEG and that warp instead.
+
+``process`` is two halves, which the training workers call separately: ``crop_pixels`` (one
+sample's geometry, random draws and pixels) and ``batch_targets`` (the targets of a whole batch
+in numpy at once: made one sample at a time, with the collation, they were about a quarter
+of a worker's time, measured).
 """
 
 from __future__ import annotations
