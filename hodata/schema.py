@@ -237,14 +237,29 @@ def encode(s: Sample) -> dict[str, bytes]:
     return out
 
 
+# The types of meta.json's fields (``Sample.meta``): checked on reading, since the loader handles
+# a batch's strings and ids together, where one hostile value would fail the whole batch.
+META_TYPES = {"key": str, "dataset": str, "ids": dict, "side": str, "object_id": str, "image": dict, "flags": dict,
+              "mano_convention": str}
+IMAGE_META_TYPES = {"format": str, "width": int, "height": int}
+
+
 def decode(fields: dict[str, bytes]) -> Sample:
     """Inverse of ``encode``; field names without a leading dot. Raises SampleError."""
     try:
         meta = json.loads(fields["meta.json"])
     except (KeyError, ValueError) as e:
         raise SampleError(f"meta.json missing or not JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise SampleError(f"meta.json is a {type(meta).__name__}, not an object")
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise SampleError(f"schema version {meta.get('schema_version')} != {SCHEMA_VERSION}")
+    for where, have, want in (("", meta, META_TYPES), ("image.", meta.get("image"), IMAGE_META_TYPES)):
+        for k, t in want.items():
+            if not isinstance(have.get(k), t) or isinstance(have.get(k), bool):
+                raise SampleError(f"meta.json: {where}{k} is {have.get(k)!r}, expected a {t.__name__}")
+    if not isinstance(meta.get("extra", {}), dict):
+        raise SampleError(f"meta.json: extra is {meta['extra']!r}, expected a dict")
     fmt = meta["image"]["format"]
     image = fields.get(f"rgb.{fmt}")
     if image is None:

@@ -102,7 +102,7 @@ def check_one_release(outputs: list[Output]) -> None:
         seen.setdefault(dataset, (version, o.dir))
 
 
-# --- one sample: hodata.crops (numpy only) ---------------------------------------------
+# --- batches in shared memory (one sample's crop: hodata.crops, numpy only) ------------
 def collate(items: list[dict], extra: dict | None = None) -> dict:
     """One batch from per-sample dicts (the eval pass): strings as lists, arrays stacked, all of
     them into one block (``_batch_block``: shared memory in a DataLoader worker), so a batch

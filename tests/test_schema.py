@@ -52,6 +52,28 @@ def test_decode_rejects_members_of_another_shape_or_dtype():
     assert schema.decode(fields).arrays["joints3d"].shape == (21, 3)
 
 
+def test_decode_rejects_hostile_meta_fields():
+    """meta.json values of the wrong type (an unhashable object id, a numeric key, a boolean
+    width, a list for the whole document) are bad samples, named, not errors later in a batch."""
+    import json
+
+    fields = schema.encode(schema_sample(joints3d=np.zeros((21, 3)) + [0, 0, 1], intrinsics=np.eye(3)))
+    fields.pop("__key__")
+    meta = json.loads(fields["meta.json"])
+    for path, value in ((("object_id",), ["a"]), (("key",), 7), (("side",), None), (("ids",), []),
+                        (("image", "width"), True), (("image", "height"), 4.5), (("extra",), "x")):
+        bad = json.loads(json.dumps(meta))
+        d = bad
+        for p in path[:-1]:
+            d = d[p]
+        d[path[-1]] = value
+        with pytest.raises(SampleError, match=rf"meta.json: {'.'.join(path)} is "):
+            schema.decode({**fields, "meta.json": json.dumps(bad).encode()})
+    with pytest.raises(SampleError, match="not an object"):
+        schema.decode({**fields, "meta.json": b"[1, 2]"})
+    assert schema.decode(fields).key == meta["key"]
+
+
 def test_root_only_joints_are_allowed_partial_nan_is_not():
     j = np.full((21, 3), np.nan)
     j[0] = [0.1, 0.0, 0.5]
