@@ -552,3 +552,38 @@ def test_batch_targets_equal_each_sample_alone(outs):
             j2[:, 0] = 63 - j2[:, 0]  # the mirror: u -> (S - 1) - u
         np.testing.assert_allclose(batch["joints2d"][i], j2, atol=1e-3)
     assert not batch["joints2d"][2].any() and batch["has_hand2d"][2] == 0
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_hostile_samples_are_skipped_not_batched(outs, tmp_path, workers):
+    """Samples whose members parse but are not the schema's — an unhashable object id, a numeric
+    side, joints of another shape — are each rejected alone, as bad samples; the batches they
+    would have joined are filled by others and the epoch goes on (the workers stack whole
+    batches at once, so nothing hostile may reach that stage)."""
+    from hodata import npio
+    from hodata.tario import ShardTarWriter, iter_tar_samples
+
+    hostile = tmp_path / "hostile"
+    shutil.copytree(outs / "s0-val", hostile)
+    changed = 0
+    for shard in sorted(hostile.glob("*.tar")):
+        samples = list(iter_tar_samples(shard))
+        with open(shard, "wb") as f:
+            w = ShardTarWriter(f, mtime=0)
+            for i, (key, fields) in enumerate(samples):
+                meta = json.loads(fields["meta.json"])
+                if i % 4 == 0:
+                    meta["object_id"] = ["not", "a", "string"]
+                elif i % 4 == 1:
+                    meta["side"] = 1
+                elif i % 4 == 2:
+                    fields["joints3d.npy"] = npio.npy_bytes(np.zeros((20, 3), np.float32))
+                if i % 4 != 3:
+                    changed += 1
+                w.write_sample(key, {**fields, "meta.json": json.dumps(meta).encode()})
+            w.close()
+    loader = make_loader(LoaderConfig(dirs=[hostile], batch_size=4, num_workers=workers, epoch_batches=6,
+                                      shuffle_buffer=8, crop_size=32, object_points=10))
+    batches = list(loader)
+    assert len(batches) == 6 and all(len(b["key"]) == 4 for b in batches) and changed > 100
+    assert int(batches[-1]["bad_samples"]) >= 18  # three of every four skipped, counted in the worker
