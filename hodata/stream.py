@@ -181,9 +181,11 @@ def _own_storage(batch: dict) -> dict:
     """The batch with every small tensor in storage of its own (see ``collate``). numpy copies
     them: ``Tensor.clone`` splits a copy this size across torch's intra-op threads, whose
     spin-waiting then competes with the workers for the cores (measured: 12 ms of each batch,
-    on 2 cores, in the process that drives the GPU)."""
-    return {k: (torch.from_numpy(v.numpy().copy()) if torch.is_tensor(v) and k != "image" else v)
-            for k, v in batch.items()}
+    on 2 cores, in the process that drives the GPU). Pinned tensors (``pin_memory=True``) are
+    kept as they are: pinning copied each into page-locked storage of its own already, and a
+    copy would lose the pinning that lets ``to_device`` copy without blocking."""
+    return {k: (torch.from_numpy(v.numpy().copy()) if torch.is_tensor(v) and k != "image" and not v.is_pinned()
+                else v) for k, v in batch.items()}
 
 
 def _batch_block(nbytes: int) -> torch.UntypedStorage:

@@ -587,3 +587,23 @@ def test_hostile_samples_are_skipped_not_batched(outs, tmp_path, workers):
     batches = list(loader)
     assert len(batches) == 6 and all(len(b["key"]) == 4 for b in batches) and changed > 100
     assert int(batches[-1]["bad_samples"]) >= 18  # three of every four skipped, counted in the worker
+
+
+def test_own_storage_copies_shared_views_and_keeps_pinned_tensors():
+    """The main process gives each small tensor of a batch storage of its own, except the image
+    and tensors already pinned (pin_memory copied those into page-locked storage of their own;
+    copying again would lose the pinning). Pinning needs an accelerator, so a pinned tensor is
+    stood in for by one that reports itself pinned."""
+    from hodata.stream import _own_storage
+
+    class Pinned(torch.Tensor):
+        def is_pinned(self, *args, **kwargs):
+            return True
+
+    block = torch.arange(10.0)
+    small, image = block[:4], block[4:]
+    pinned = torch.ones(3).as_subclass(Pinned)
+    out = _own_storage({"joints": small, "image": image, "K": pinned, "key": ["a"]})
+    assert out["image"] is image and out["K"] is pinned and out["key"] == ["a"]
+    assert out["joints"].untyped_storage().data_ptr() != block.untyped_storage().data_ptr()
+    assert out["joints"].untyped_storage().nbytes() == 16 and out["joints"].tolist() == [0.0, 1.0, 2.0, 3.0]
