@@ -50,5 +50,6 @@ class Batch(TypedDict, total=False):
 STRING_KEYS = ("key", "dataset", "object_id", "side", "mano_convention")
 # With LoaderConfig(device_decode=True) a batch has, instead of ``image`` until ``to_device`` makes
 # it: ``jpeg`` (list of B bytes), ``crop_affine`` (B, 2, 3) float64 map from each image's pixels to
-# the crop's, ``crop_jitter`` (B, 4) colour-jitter factors, ``crop_size`` (B,) int64 S.
+# the crop's, ``crop_jitter`` (B, 4) colour-jitter factors, ``crop_size`` (B,) int64 S
+# (``hodata.crops.DEVICE_DECODE_KEYS``).
 MASK_KEYS = ("has_hand3d", "has_root3d", "has_hand2d", "has_hand_verts", "has_obj_points", "has_mano")

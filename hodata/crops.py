@@ -131,8 +131,10 @@ def process(sample: schema.Sample, objects, cfg, rng: np.random.Generator | None
     return {**{k: v for k, v in pixels.items() if k in PIXEL_KEYS}, **one}
 
 
-# What crop_pixels passes on into a sample's dict: the crop, or (device_decode) what makes it.
-PIXEL_KEYS = ("image", "jpeg", "crop_affine", "crop_jitter", "crop_size")
+# What crop_pixels passes on into a sample's dict: the crop, or (device_decode) what
+# hodata.device_crops makes it from.
+DEVICE_DECODE_KEYS = ("jpeg", "crop_affine", "crop_jitter", "crop_size")
+PIXEL_KEYS = ("image", *DEVICE_DECODE_KEYS)
 
 
 def crop_pixels(sample: schema.Sample, cfg, rng: np.random.Generator | None,
@@ -212,9 +214,7 @@ def batch_targets(samples: list, pixels: list[dict], objects: list, cfg, point_r
     has_j3 = np.isfinite(j3).all(axis=(1, 2))
     has_root = np.isfinite(j3[:, 0]).all(axis=1)
     j3 = j3 * mirror
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = j3 @ K.transpose(0, 2, 1)
-        projected = q[..., :2] / q[..., 2:]
+    projected = geometry.project(j3, K)
     # Without 3D joints, the stored 2D joints (where all are finite) go through the crop's map.
     j2 = stacked("joints2d")
     j2_finite = np.isfinite(j2).all(axis=(1, 2))
@@ -232,8 +232,7 @@ def batch_targets(samples: list, pixels: list[dict], objects: list, cfg, point_r
             obj_pts[i] = pts[pick]
             has_obj[i] = True
     if has_obj.any():
-        pose = stacked("obj_pose")[has_obj]
-        posed = obj_pts[has_obj] @ pose[:, :3, :3].transpose(0, 2, 1) + pose[:, None, :3, 3]
+        posed = geometry.transform_points(stacked("obj_pose")[has_obj], obj_pts[has_obj])
         obj_pts[has_obj] = (posed @ RT[has_obj]) * mirror[has_obj]
 
     mano_to_cam = stacked("mano_to_cam")

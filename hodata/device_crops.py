@@ -23,7 +23,7 @@ import torch
 
 from hodata import crops, images
 
-KEYS = ("jpeg", "crop_affine", "crop_jitter", "crop_size")
+KEYS = crops.DEVICE_DECODE_KEYS  # what a device_decode batch carries instead of image
 
 
 def _torchvision_decode():

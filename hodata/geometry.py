@@ -14,10 +14,11 @@ def rigid(R, t) -> np.ndarray:
 
 
 def transform_points(T, points) -> np.ndarray:
-    """Apply a 4x4 transform to (N, 3) points."""
+    """Apply a 4x4 transform to (N, 3) points, or a stack of B transforms (B, 4, 4) to stacked
+    points (B, N, 3)."""
     T = np.asarray(T, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64)
-    return pts @ T[:3, :3].T + T[:3, 3]
+    return pts @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
 
 
 def invert_rigid(T) -> np.ndarray:
@@ -54,11 +55,12 @@ def axis_angle_to_matrix(rvec) -> np.ndarray:
 
 
 def project(points, K) -> np.ndarray:
-    """Pinhole projection of camera-frame (N, 3) points with intrinsics K -> (N, 2) pixels."""
+    """Pinhole projection of camera-frame (N, 3) points with intrinsics K -> (N, 2) pixels, or
+    of stacked points (B, N, 3) with B intrinsics (B, 3, 3) -> (B, N, 2)."""
     pts = np.asarray(points, dtype=np.float64)
-    q = pts @ np.asarray(K, dtype=np.float64).T
+    q = pts @ np.swapaxes(np.asarray(K, dtype=np.float64), -1, -2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return q[:, :2] / q[:, 2:3]
+        return q[..., :2] / q[..., 2:3]
 
 
 def min_distance_brute(a, b, chunk: int = 4096) -> float:

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from hodata import remote, schema, stages
-from hodata.crops import PIXEL_KEYS, batch_targets, crop_pixels, process
+from hodata.crops import DEVICE_DECODE_KEYS, batch_targets, crop_pixels, process
 from hodata.crops import crop_transform, decode_for_crop  # noqa: F401 (re-exported)
 from hodata.errors import UsageError
 from hodata.output import Output
@@ -113,9 +113,9 @@ def collate(items: list[dict], extra: dict | None = None) -> dict:
     arrays to put in the same block."""
     first = items[0]
     arrays = {k: np.asarray(v) for k, v in first.items() if not isinstance(v, (str, bytes))}
-    specs = {k: ((len(items), *a.shape), a.dtype) for k, a in sorted(arrays.items(), key=lambda kv: kv[0] != "image")}
+    specs = {k: ((len(items), *a.shape), a.dtype) for k, a in arrays.items()}
     extra = {k: np.asarray(v) for k, v in (extra or {}).items()}
-    specs.update({k: (v.shape, v.dtype) for k, v in extra.items()})
+    specs.update(_array_specs(extra))
     out = _place(_batch_block(_end(specs)), 0, specs)
     for k, t in out.items():
         if k in extra:
@@ -130,15 +130,14 @@ def batch_of(values: dict, image: torch.Tensor | None = None) -> dict:
     """A batch from whole-batch values (``crops.batch_targets``): the arrays copied into the
     spare room after ``image`` in its block (``image_batch(..., spare=)``), or into a block of
     their own where it has too little; lists kept as they are."""
-    arrays = {k: v for k, v in values.items() if isinstance(v, np.ndarray)}
-    specs = {k: (v.shape, v.dtype) for k, v in arrays.items()}
+    specs = _array_specs(values)
     if image is not None and _end(specs, image.nbytes) <= image.untyped_storage().nbytes():
         block, start = image.untyped_storage(), image.nbytes
     else:
         block, start = _batch_block(_end(specs)), 0
     out = _place(block, start, specs)
     for k, t in out.items():
-        np.copyto(t.numpy(), arrays[k])
+        np.copyto(t.numpy(), values[k])
     out.update({k: v for k, v in values.items() if k not in out})
     if image is not None:
         out["image"] = image
@@ -155,6 +154,11 @@ def image_batch(batch_size: int, crop_size: int, spare: int = 0) -> torch.Tensor
 
 
 _ALIGN = 64  # every array of a block starts on a cache line
+
+
+def _array_specs(values: dict) -> dict[str, tuple[tuple, np.dtype]]:
+    """name -> (shape, dtype) of the numpy arrays among ``values``."""
+    return {k: (v.shape, v.dtype) for k, v in values.items() if isinstance(v, np.ndarray)}
 
 
 def _end(specs: dict[str, tuple[tuple, np.dtype]], start: int = 0) -> int:
@@ -288,14 +292,13 @@ class _TrainStream(torch.utils.data.IterableDataset):
             point_rngs.append(np.random.default_rng([cfg.seed, self.rank, wid, n, 1]))
             if len(samples) == cfg.batch_size:
                 values = batch_targets(samples, pixels, objects, cfg, point_rngs)
-                for k in PIXEL_KEYS:  # device_decode: what to_device makes the crops from
+                for k in DEVICE_DECODE_KEYS:  # what to_device makes the crops from
                     if k in pixels[0]:
                         values[k] = [p[k] for p in pixels] if k == "jpeg" else np.stack([p[k] for p in pixels])
                 values["bad_samples"] = np.array(self.bad[0], np.int64)
                 out = batch_of(values, image)
                 if image is not None:
-                    spare = _end({k: (v.shape, v.dtype) for k, v in values.items() if isinstance(v, np.ndarray)},
-                                 image.nbytes) - image.nbytes
+                    spare = _end(_array_specs(values), image.nbytes) - image.nbytes
                 yield out
                 image = None
                 samples, pixels, objects, point_rngs = [], [], [], []
