@@ -77,3 +77,21 @@ def test_crop_box_is_centred_on_the_integer_centre_of_the_joint_box():
     assert x1 - x0 == pytest.approx(2.2 * 20.7) and y1 - y0 == pytest.approx(2.2 * 20.7)
     x0, y0, x1, y1 = geometry.crop_box([0.0, 0.0, 9.0, 30.0], scale=2.0)  # the longer side is y
     assert (x0 + x1) / 2 == 4.0 and (y0 + y1) / 2 == 15.0 and x1 - x0 == 60.0
+
+
+def test_stacked_transforms_and_projections_equal_one_at_a_time():
+    """transform_points and project take stacks (B transforms or intrinsics, B point sets), as
+    the loader's batch_targets uses them; each row equals the single call, and a point by hand."""
+    rng = np.random.default_rng(3)
+    T = np.stack([geometry.rigid(geometry.axis_angle_to_matrix(rng.normal(size=3)), rng.normal(size=3))
+                  for _ in range(4)])
+    K = np.stack([np.array([[500.0 + i, 0, 320], [0, 510.0, 240], [0, 0, 1]]) for i in range(4)])
+    pts = rng.normal(size=(4, 7, 3)) + [0, 0, 2]
+    moved, seen = geometry.transform_points(T, pts), geometry.project(pts, K)
+    assert moved.shape == (4, 7, 3) and seen.shape == (4, 7, 2)
+    for b in range(4):
+        np.testing.assert_array_equal(moved[b], geometry.transform_points(T[b], pts[b]))
+        np.testing.assert_array_equal(seen[b], geometry.project(pts[b], K[b]))
+        x, y, z = pts[b, 0]
+        np.testing.assert_allclose(moved[b, 0], T[b, :3, :3] @ [x, y, z] + T[b, :3, 3], atol=1e-12)
+        np.testing.assert_allclose(seen[b, 0], [K[b, 0, 0] * x / z + 320, 510.0 * y / z + 240], atol=1e-9)
