@@ -9,10 +9,10 @@ geometry can be used and tested without the training extra.
 warped by K_crop·R·K⁻¹. With ``device_decode`` the pixels are left to ``hodata.device_crops``:
 the sample carries the JPEG and that warp instead.
 
-``process`` is two halves, which the training workers call separately: ``crop_pixels`` (one
-sample's geometry, random draws and pixels) and ``batch_targets`` (the targets of a whole batch
-in numpy at once: made one sample at a time, with the collation, they were about a quarter
-of a worker's time, measured).
+``process`` is ``crop_pixels`` (one sample's crop: ``crop_plan``, its geometry and random draws,
+then ``render_crop``, its pixels) and ``batch_targets`` (the targets of a whole batch in numpy at
+once: made one sample at a time, with the collation, they were about a quarter of a worker's
+time, measured). The training workers call the three separately, each over a whole batch.
 """
 
 from __future__ import annotations
@@ -139,50 +139,61 @@ PIXEL_KEYS = ("image", *DEVICE_DECODE_KEYS)
 
 def crop_pixels(sample: schema.Sample, cfg, rng: np.random.Generator | None,
                 image_out: np.ndarray | None = None) -> dict:
-    """The per-sample half of ``process``: the crop's geometry and random draws, and its pixels.
+    """The per-sample half of ``process``: ``crop_plan`` (the crop's geometry and random draws)
+    then ``render_crop`` (its pixels), in one dict.
 
     Returns ``A`` (image -> crop affine), ``R``, ``K`` (the crop's intrinsics, mirrored where
-    ``flipped``), ``flipped``, and the pixels: ``image`` (3, S, S) uint8 RGB, or nothing when
-    they were written into ``image_out``; with ``cfg.device_decode`` instead ``jpeg``,
-    ``crop_affine`` (the map from its pixels to the crop's, the mirror included), ``crop_jitter``
-    and ``crop_size`` for ``hodata.device_crops``. The draws come from ``rng`` in a fixed order:
-    crop centre, scale, rotation, then colour jitter."""
+    ``flipped``), ``flipped``, ``jitter`` (the colour-jitter draws, or None), and the pixels:
+    ``image`` (3, S, S) uint8 RGB, or nothing when they were written into ``image_out``; with
+    ``cfg.device_decode`` instead ``jpeg``, ``crop_affine`` (the map from its pixels to the
+    crop's, the mirror included), ``crop_jitter`` and ``crop_size`` for ``hodata.device_crops``."""
+    plan = crop_plan(sample, cfg, rng)
+    plan.update(render_crop(sample, plan, cfg, image_out))
+    return plan
+
+
+def crop_plan(sample: schema.Sample, cfg, rng: np.random.Generator | None) -> dict:
+    """A sample's crop without its pixels: ``A``, ``R``, ``K``, ``flipped`` and ``jitter`` (see
+    ``crop_pixels``). Every random draw of a sample is made here, from ``rng`` in a fixed order:
+    crop centre, scale, rotation, then colour jitter. The training workers plan a whole batch
+    before rendering any of it: the Python of the planning and the C of the decoding then run
+    each in a warm cache (measured in one process: 5-15 % less CPU a sample than alternating them)."""
     A, R, K_crop = crop_transform(sample, cfg, rng)
-    S = cfg.crop_size
-    on_device = getattr(cfg, "device_decode", False)
-    if on_device:  # hodata.device_crops decodes and warps where the batch goes; the same draws here
-        crop = None
-    else:
-        img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode,
-                                     S if cfg.region_decode else None, (sample.width, sample.height))
-        crop = cv2.warpAffine(img, A_img, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    jitter = NO_JITTER
-    if rng is not None and cfg.color_jitter:
-        jitter = jitter_factors(cfg.color_jitter, rng)
-        if crop is not None:
-            crop = color_jitter(crop[..., ::-1], jitter)[..., ::-1]
+    jitter = jitter_factors(cfg.color_jitter, rng) if rng is not None and cfg.color_jitter else None
     flipped = bool(cfg.flip_left and sample.side == "left")
     if flipped:
         # Mirror the camera: X -> (-x, y, z), image columns reversed, c_x -> (S - 1) - c_x; the
         # stored 3D targets still project exactly onto the mirrored crop (batch_targets).
-        if crop is not None:
-            crop = crop[:, ::-1]
         K_crop = K_crop.copy()
-        K_crop[0, 2] = (S - 1) - K_crop[0, 2]
-    out = {"A": A, "R": R, "K": K_crop, "flipped": flipped}
-    if on_device:
+        K_crop[0, 2] = (cfg.crop_size - 1) - K_crop[0, 2]
+    return {"A": A, "R": R, "K": K_crop, "flipped": flipped, "jitter": jitter}
+
+
+def render_crop(sample: schema.Sample, plan: dict, cfg, image_out: np.ndarray | None = None) -> dict:
+    """The pixels of a ``crop_plan``: the source decoded where the crop needs it, warped by
+    ``plan["A"]``, colour-jittered and mirrored as planned, as RGB planes — in ``image_out`` (a
+    (3, S, S) uint8 array; then the dict is empty) or under ``image``. With ``cfg.device_decode``
+    what ``hodata.device_crops`` makes them from instead (see ``crop_pixels``)."""
+    A, jitter, S = plan["A"], plan["jitter"], cfg.crop_size
+    if getattr(cfg, "device_decode", False):  # hodata.device_crops decodes and warps where the batch goes
         A_crop = np.vstack([A, [0.0, 0.0, 1.0]])
-        if flipped:
+        if plan["flipped"]:
             A_crop = np.array([[-1.0, 0.0, S - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ A_crop
-        out.update(jpeg=sample.image, crop_affine=A_crop[:2], crop_jitter=np.asarray(jitter, np.float64),
-                   crop_size=np.int64(S))
-    elif image_out is None:
+        return {"jpeg": sample.image, "crop_affine": A_crop[:2],
+                "crop_jitter": np.asarray(NO_JITTER if jitter is None else jitter, np.float64), "crop_size": np.int64(S)}
+    img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode,
+                                 S if cfg.region_decode else None, (sample.width, sample.height))
+    crop = cv2.warpAffine(img, A_img, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    if jitter is not None:
+        crop = color_jitter(crop[..., ::-1], jitter)[..., ::-1]
+    if plan["flipped"]:
+        crop = crop[:, ::-1]
+    if image_out is None:
         # uint8 across the worker boundary and to the device (4x less to copy); to_device
         # normalises it where the model runs.
-        out["image"] = rgb_planes(crop)
-    else:
-        rgb_planes(crop, image_out)
-    return out
+        return {"image": rgb_planes(crop)}
+    rgb_planes(crop, image_out)
+    return {}
 
 
 def _zeroed(x) -> np.ndarray:

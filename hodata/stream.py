@@ -6,8 +6,9 @@ batches: dicts of tensors whose keys, shapes and frames are the contract in ``ho
 (``image`` is (B, 3, S, S) **uint8** RGB; ``to_device`` moves a batch to the model's device and
 makes it float RGB − 0.5 there; masked values are 0, never NaN). The stream's stages (draw,
 mix, shuffle, skip) are the plain generators of ``hodata.stages``; one sample's crop is
-``hodata.crops`` (numpy only), written by the workers straight into its batch's shared memory;
-rank and world size come from ``hodata.ranks``.
+``hodata.crops`` (numpy only), written by the workers straight into its batch's shared memory
+(blocks reused once the main process lets go of them: ``BlockPool``); rank and world size come
+from ``hodata.ranks``.
 
 * **train**: every rank draws shards with replacement from a generator seeded by (seed, rank,
   worker), shuffles *undecoded* samples in a buffer, decodes, augments (crop centre/scale/
@@ -27,17 +28,18 @@ rank and world size come from ``hodata.ranks``.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import random
+import weakref
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from hodata import remote, schema, stages
-from hodata.crops import DEVICE_DECODE_KEYS, batch_targets, crop_pixels, process
+from hodata.crops import DEVICE_DECODE_KEYS, batch_targets, crop_plan, process, render_crop
 from hodata.crops import crop_transform, decode_for_crop  # noqa: F401 (re-exported)
 from hodata.errors import UsageError
 from hodata.output import Output
@@ -47,6 +49,7 @@ log = logging.getLogger("hodata.stream")
 # row, instead of skipping forever.
 MAX_CONSECUTIVE_BAD_SAMPLES = 256
 MAX_CONSECUTIVE_EMPTY_SHARDS = 64
+BATCH_BLOCKS_PER_WORKER = 5  # the prefetched batches (2), the one being made, the main process's, one kept
 
 
 @dataclass
@@ -144,13 +147,83 @@ def batch_of(values: dict, image: torch.Tensor | None = None) -> dict:
     return out
 
 
-def image_batch(batch_size: int, crop_size: int, spare: int = 0) -> torch.Tensor:
-    """(B, 3, S, S) uint8 for a batch's crops, at the start of a block (``_batch_block``) with
-    ``spare`` bytes after it for the batch's other arrays (``batch_of``): the workers write each
-    crop into its slot (``crop_pixels(..., image_out=)``), and the batch crosses to the main
-    process as one block, without another copy."""
+def image_batch(batch_size: int, crop_size: int, spare: int = 0, block: torch.UntypedStorage | None = None):
+    """(B, 3, S, S) uint8 for a batch's crops, at the start of a block (``_batch_block``, or
+    ``block`` where given: see ``image_block_bytes``) with ``spare`` bytes after it for the
+    batch's other arrays (``batch_of``): the workers write each crop into its slot
+    (``crop_pixels(..., image_out=)``), and the batch crosses to the main process as one block,
+    without another copy."""
     specs = {"image": ((batch_size, 3, crop_size, crop_size), np.uint8)}
-    return _place(_batch_block(_end(specs) + spare), 0, specs)["image"]
+    return _place(block if block is not None else _batch_block(_end(specs) + spare), 0, specs)["image"]
+
+
+def image_block_bytes(batch_size: int, crop_size: int, spare: int = 0) -> int:
+    """The size of the block ``image_batch`` makes for these arguments."""
+    return _end({"image": ((batch_size, 3, crop_size, crop_size), np.uint8)}) + spare
+
+
+class BlockPool:
+    """A training worker's batch blocks, reused once the main process has let go of them.
+
+    A fresh block of shared memory costs its process a page fault per 4 KiB on first touch
+    (tmpfs pages), and a file and its handshake to create: measured, about a tenth of a worker's
+    time a sample at 256 px. So each worker keeps up to ``size`` blocks, and a batch carries its
+    block's lease: (worker, slot, lease number). The main process returns the lease when the
+    batch's image is garbage: ``StreamLoader`` gives the image storage that holds a numpy view
+    of the block, with a finalizer on that view, so the lease comes back only after every
+    tensor, view and numpy array of the image is gone. Until then the block is not written.
+
+    Two tables in shared memory (made before the workers start), each with one writer: ``lent``
+    (the worker: the number of the slot's current lease) and ``returned`` (the main process: the
+    highest lease number given back). A slot is free when they are equal. When every slot is
+    lent (a consumer that keeps many images, or bypasses ``StreamLoader``), the slot lent longest
+    ago gets a fresh block and a new number; its old block is the holder's alone, and returning
+    its older lease frees nothing."""
+
+    def __init__(self, workers: int, size: int):
+        self.lent = torch.zeros((max(1, workers), size), dtype=torch.int64)
+        self.returned = torch.zeros((max(1, workers), size), dtype=torch.int64)
+        if workers > 0:
+            self.lent.share_memory_()
+            self.returned.share_memory_()
+        self._blocks: list = []  # this process's blocks, by slot (each worker has its own copy)
+
+    def take(self, nbytes: int, row: int) -> tuple[torch.UntypedStorage, np.ndarray]:
+        """(block of at least ``nbytes``, its lease) for worker ``row``."""
+        lent, returned = self.lent[row].numpy(), self.returned[row].numpy()
+        slot = next((k for k in range(len(self._blocks)) if lent[k] == returned[k]), None)
+        if slot is None and len(self._blocks) < len(lent):
+            slot = len(self._blocks)
+            self._blocks.append(None)
+        elif slot is None:
+            slot = int(np.argmin(lent))  # every slot lent: the oldest lease's block goes to its holder
+            self._blocks[slot] = None
+        if self._blocks[slot] is None or self._blocks[slot].nbytes() < nbytes:
+            self._blocks[slot] = _batch_block(nbytes)
+        lent[slot] += 1
+        return self._blocks[slot], np.array([row, slot, lent[slot]], np.int64)
+
+    def give_back(self, lease) -> None:
+        """Return a lease (the main process, once nothing reads its block)."""
+        row, slot, number = (int(x) for x in lease)
+        if number > self.returned[row, slot]:
+            self.returned[row, slot] = number
+
+    def lend_image(self, batch: dict) -> dict:
+        """The main process's side: the batch without its ``lease``, its image in storage whose
+        release returns the lease (see the class)."""
+        lease = batch.pop("lease", None)
+        if lease is None:
+            return batch
+        lease = tuple(int(x) for x in lease)
+        image = batch.get("image")
+        if image is None or image.is_pinned():  # pinning copied it: the block is read already
+            self.give_back(lease)
+            return batch
+        view = image.numpy()
+        weakref.finalize(view, self.give_back, lease)
+        batch["image"] = torch.from_numpy(view)
+        return batch
 
 
 _ALIGN = 64  # every array of a block starts on a cache line
@@ -243,6 +316,8 @@ class _TrainStream(torch.utils.data.IterableDataset):
             raise UsageError(f"weights {cfg.weights}: need one non-negative weight per output")
         self.probs = np.asarray(w, np.float64) / sum(w)
         self.bad = [0]
+        # blocks for the batches in the queue, the main process's current one and the pin thread's
+        self.pool = BlockPool(cfg.num_workers, BATCH_BLOCKS_PER_WORKER)
 
     def _raw(self, oi: int, rng: random.Random):
         """Endless raw samples of output ``oi``: shards drawn with replacement. An output whose
@@ -260,48 +335,71 @@ class _TrainStream(torch.utils.data.IterableDataset):
                                  "the output is damaged (run hodata verify)")
 
     def _batches(self, numbered, wid: int):
-        """Batches of crops of (position, (output, (key, fields))) items: each sample's pixels
-        are cropped into its slot of the batch's image block, and the targets are computed for
-        the whole batch at once (``crops.batch_targets``). A sample that fails is skipped and
-        counted, and an output whose samples keep failing raises."""
+        """Batches of crops of (position, (output, (key, fields))) items. A batch is made in
+        phases: its samples are decoded and planned (``crops.crop_plan``: geometry, every random
+        draw), then their pixels rendered, each into its slot of the batch's image block, then
+        the targets computed for the whole batch at once (``crops.batch_targets``). A sample that
+        fails is skipped and counted, in stream order, and the next ones fill its place; an
+        output whose samples keep failing raises."""
         cfg = self.cfg
         in_place = not getattr(cfg, "device_decode", False)
         failures = [0] * len(self.outputs)
-        image, spare = None, 0
-        samples, pixels, objects, point_rngs = [], [], [], []
-        for n, (oi, (key, fields)) in numbered:
-            if in_place and image is None:
-                # with room for the other arrays (as large as the last batch's): one block a batch
-                image = image_batch(cfg.batch_size, cfg.crop_size, spare)
-                slots = image.numpy()
-            rng = np.random.default_rng([cfg.seed, self.rank, wid, n]) if cfg.augment else None
-            try:
-                sample = schema.decode(fields)
-                crop = crop_pixels(sample, cfg, rng, None if image is None else slots[len(samples)])
-            except Exception as e:  # noqa: BLE001 - one bad sample never ends the epoch
-                _bad(self.bad, f"{self.outputs[oi].dir}:{key}", e)
-                failures[oi] += 1
-                if failures[oi] >= MAX_CONSECUTIVE_BAD_SAMPLES:
-                    raise UsageError(f"{self.outputs[oi].dir}: {failures[oi]} samples in a row could not be "
-                                     f"decoded (last: {key}: {type(e).__name__}: {e}); no batch can be made") from None
-                continue
-            failures[oi] = 0
-            samples.append(sample)
-            pixels.append(crop)
-            objects.append(self.outputs[oi].objects())
-            point_rngs.append(np.random.default_rng([cfg.seed, self.rank, wid, n, 1]))
-            if len(samples) == cfg.batch_size:
-                values = batch_targets(samples, pixels, objects, cfg, point_rngs)
-                for k in DEVICE_DECODE_KEYS:  # what to_device makes the crops from
-                    if k in pixels[0]:
-                        values[k] = [p[k] for p in pixels] if k == "jpeg" else np.stack([p[k] for p in pixels])
-                values["bad_samples"] = np.array(self.bad[0], np.int64)
-                out = batch_of(values, image)
-                if image is not None:
-                    spare = _end(_array_specs(values), image.nbytes) - image.nbytes
-                yield out
-                image = None
-                samples, pixels, objects, point_rngs = [], [], [], []
+        numbered = iter(numbered)
+        spare = 0
+        while True:
+            # with room for the other arrays (as large as the last batch's): one block a batch
+            image = lease = None
+            if in_place:
+                block, lease = self.pool.take(image_block_bytes(cfg.batch_size, cfg.crop_size, spare), wid)
+                image = image_batch(cfg.batch_size, cfg.crop_size, block=block)
+            slots = None if image is None else image.numpy()
+            samples, pixels, objects, point_rngs = [], [], [], []
+            while len(samples) < cfg.batch_size:
+                chunk = list(itertools.islice(numbered, cfg.batch_size - len(samples)))
+                if not chunk:
+                    return
+                planned, errors = [], {}
+                for n, (oi, (key, fields)) in chunk:
+                    rng = np.random.default_rng([cfg.seed, self.rank, wid, n]) if cfg.augment else None
+                    try:
+                        sample = schema.decode(fields)
+                        plan = crop_plan(sample, cfg, rng)
+                    except Exception as e:  # noqa: BLE001 - one bad sample never ends the epoch
+                        errors[n] = e
+                        continue
+                    planned.append((n, sample, plan, self.outputs[oi].objects(),
+                                    np.random.default_rng([cfg.seed, self.rank, wid, n, 1])))
+                for n, sample, plan, objs, point_rng in planned:
+                    try:
+                        plan.update(render_crop(sample, plan, cfg, None if slots is None else slots[len(samples)]))
+                    except Exception as e:  # noqa: BLE001
+                        errors[n] = e
+                        continue
+                    samples.append(sample)
+                    pixels.append(plan)
+                    objects.append(objs)
+                    point_rngs.append(point_rng)
+                for n, (oi, (key, _)) in chunk:
+                    e = errors.get(n)
+                    if e is None:
+                        failures[oi] = 0
+                        continue
+                    _bad(self.bad, f"{self.outputs[oi].dir}:{key}", e)
+                    failures[oi] += 1
+                    if failures[oi] >= MAX_CONSECUTIVE_BAD_SAMPLES:
+                        raise UsageError(f"{self.outputs[oi].dir}: {failures[oi]} samples in a row could not be "
+                                         f"decoded (last: {key}: {type(e).__name__}: {e}); no batch can be made")
+            values = batch_targets(samples, pixels, objects, cfg, point_rngs)
+            for k in DEVICE_DECODE_KEYS:  # what to_device makes the crops from
+                if k in pixels[0]:
+                    values[k] = [p[k] for p in pixels] if k == "jpeg" else np.stack([p[k] for p in pixels])
+            values["bad_samples"] = np.array(self.bad[0], np.int64)
+            if lease is not None:
+                values["lease"] = lease
+            out = batch_of(values, image)
+            if image is not None:
+                spare = _end(_array_specs(values), image.nbytes) - image.nbytes
+            yield out
 
     def __iter__(self):
         cfg = self.cfg
@@ -419,11 +517,12 @@ class StreamLoader:
         if self._it is None:
             self._it = iter(self._loader)
             for _ in range(self.cfg.start_step % max(1, self.cfg.num_workers)):
-                next(self._it)
+                self.dataset.pool.lend_image(next(self._it))
+        pool = self.dataset.pool
         for _ in range(self.epoch_batches):
             batch = next(self._it)
             self.step += 1
-            yield _own_storage(batch)
+            yield pool.lend_image(_own_storage(batch))
 
 
 def make_loader(cfg: LoaderConfig) -> StreamLoader:

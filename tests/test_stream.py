@@ -557,7 +557,8 @@ def test_batch_targets_equal_each_sample_alone(outs):
 @pytest.mark.parametrize("workers", [0, 2])
 def test_hostile_samples_are_skipped_not_batched(outs, tmp_path, workers):
     """Samples whose members parse but are not the schema's — an unhashable object id, a numeric
-    side, joints of another shape — are each rejected alone, as bad samples; the batches they
+    side, joints of another shape, a JPEG that does not decode — are each rejected alone, as bad
+    samples; the batches they
     would have joined are filled by others and the epoch goes on (the workers stack whole
     batches at once, so nothing hostile may reach that stage)."""
     from hodata import npio
@@ -578,7 +579,9 @@ def test_hostile_samples_are_skipped_not_batched(outs, tmp_path, workers):
                     meta["side"] = 1
                 elif i % 4 == 2:
                     fields["joints3d.npy"] = npio.npy_bytes(np.zeros((20, 3), np.float32))
-                if i % 4 != 3:
+                elif i % 8 == 7:  # fails only when its pixels are made, after the batch is planned
+                    fields["rgb.jpg"] = b"\xff\xd8\xff" + bytes(100)
+                if i % 8 != 3:
                     changed += 1
                 w.write_sample(key, {**fields, "meta.json": json.dumps(meta).encode()})
             w.close()
@@ -586,7 +589,7 @@ def test_hostile_samples_are_skipped_not_batched(outs, tmp_path, workers):
                                       shuffle_buffer=8, crop_size=32, object_points=10))
     batches = list(loader)
     assert len(batches) == 6 and all(len(b["key"]) == 4 for b in batches) and changed > 100
-    assert int(batches[-1]["bad_samples"]) >= 18  # three of every four skipped, counted in the worker
+    assert int(batches[-1]["bad_samples"]) >= 21  # seven of every eight skipped, counted in the worker
 
 
 def test_own_storage_copies_shared_views_and_keeps_pinned_tensors():
@@ -607,3 +610,55 @@ def test_own_storage_copies_shared_views_and_keeps_pinned_tensors():
     assert out["image"] is image and out["K"] is pinned and out["key"] == ["a"]
     assert out["joints"].untyped_storage().data_ptr() != block.untyped_storage().data_ptr()
     assert out["joints"].untyped_storage().nbytes() == 16 and out["joints"].tolist() == [0.0, 1.0, 2.0, 3.0]
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_batch_blocks_are_reused_only_after_the_image_is_let_go(outs, workers, monkeypatch):
+    """The workers reuse a batch's block once the main process has let go of its image, and never
+    before. Images kept as the tensor, as a slice of it, or as a numpy view of it (the tensor
+    itself dropped) keep their pixels to the end of a long epoch (compared with copies taken on
+    arrival), while the blocks of the images dropped at once are reused: in-process, a 60-batch
+    epoch makes only a few."""
+    from hodata import stream
+
+    made = [0]
+    fresh = stream._batch_block
+
+    def counted(nbytes):
+        made[0] += 1
+        return fresh(nbytes)
+
+    monkeypatch.setattr(stream, "_batch_block", counted)
+    cfg = LoaderConfig(dirs=[outs / "s0-val"], batch_size=4, num_workers=workers, epoch_batches=60,
+                       shuffle_buffer=16, crop_size=32, object_points=10)
+    kept, copies = [], []
+    loader = make_loader(cfg)
+    for i, batch in enumerate(loader):
+        assert "lease" not in batch
+        image = batch["image"]
+        if i % 15 == 3:
+            kept.append(image)
+        elif i % 15 == 7:
+            kept.append(image[1:3])
+        elif i % 15 == 11:
+            kept.append(image.numpy()[2])
+        else:
+            continue
+        copies.append((kept[-1].numpy() if torch.is_tensor(kept[-1]) else kept[-1]).copy())
+    assert len(kept) == 12
+    for k, c in zip(kept, copies):
+        np.testing.assert_array_equal(k.numpy() if torch.is_tensor(k) else k, c)
+    # the samples differ from batch to batch, so a reused block would have shown in the kept images
+    assert len({c.tobytes() for c in copies}) == len(copies)
+    if workers == 0:
+        # the pool's slots, at most one more for each kept image (its slot goes to a fresh block
+        # when every slot is lent), and one for the first batch (its small arrays' room is known
+        # only after it)
+        assert made[0] <= stream.BATCH_BLOCKS_PER_WORKER + 12 + 1, made[0]
+    pool = loader.dataset.pool
+    lent_before = int((pool.lent > pool.returned).sum())
+    del kept, batch, image
+    import gc
+
+    gc.collect()
+    assert int((pool.lent > pool.returned).sum()) < lent_before
