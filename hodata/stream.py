@@ -200,7 +200,9 @@ class BlockPool:
             self._blocks[slot] = None
         if self._blocks[slot] is None or self._blocks[slot].nbytes() < nbytes:
             self._blocks[slot] = _batch_block(nbytes)
-        lent[slot] += 1
+        # numbers rise across the row (a restarted worker goes on from the table), so the
+        # smallest is the lease lent longest ago, and no old return can match a new lease
+        lent[slot] = lent.max() + 1
         return self._blocks[slot], np.array([row, slot, lent[slot]], np.int64)
 
     def give_back(self, lease) -> None:

@@ -662,3 +662,34 @@ def test_batch_blocks_are_reused_only_after_the_image_is_let_go(outs, workers, m
 
     gc.collect()
     assert int((pool.lent > pool.returned).sum()) < lent_before
+
+
+def test_block_pool_leases_by_hand():
+    """The pool's bookkeeping, step by step against hand-worked leases (worker, slot, number):
+    a free slot's block is reused; with every slot lent, the lease lent longest ago loses its
+    slot to a fresh block, and returning that old lease frees nothing; returns out of order keep
+    the highest; a restarted worker's numbers go on from the tables."""
+    from hodata.stream import BlockPool
+
+    pool = BlockPool(0, 2)
+    b1, l1 = pool.take(100, 0)
+    b2, l2 = pool.take(100, 0)
+    assert l1.tolist() == [0, 0, 1] and l2.tolist() == [0, 1, 2] and b1 is not b2
+    b3, l3 = pool.take(100, 0)  # both lent: slot 0 (lease 1, the oldest) gets a fresh block
+    assert l3.tolist() == [0, 0, 3] and b3 is not b1 and b3 is not b2
+    pool.give_back(l1)  # the evicted lease: slot 0 is still lent (to lease 3)
+    b4, l4 = pool.take(100, 0)
+    assert l4.tolist() == [0, 1, 4] and b4 is not b2
+    pool.give_back(l3)
+    b5, l5 = pool.take(100, 0)  # slot 0 free: its block again
+    assert l5.tolist() == [0, 0, 5] and b5 is b3
+    b6, l6 = pool.take(200, 0)  # nothing free, and a larger block asked for
+    assert l6.tolist() == [0, 1, 6] and b6.nbytes() >= 200
+    pool.give_back(l6)
+    pool.give_back(l4)  # late, out of order: the slot stays free
+    b7, l7 = pool.take(150, 0)
+    assert l7.tolist() == [0, 1, 7] and b7 is b6
+    restarted = BlockPool(0, 2)
+    restarted.lent, restarted.returned = pool.lent, pool.returned
+    _, l8 = restarted.take(100, 0)
+    assert l8[2] == 8
