@@ -131,7 +131,7 @@ def collate(items: list[dict], extra: dict | None = None) -> dict:
 
 def batch_of(values: dict, image: torch.Tensor | None = None) -> dict:
     """A batch from whole-batch values (``crops.batch_targets``): the arrays copied into the
-    spare room after ``image`` in its block (``image_batch(..., spare=)``), or into a block of
+    spare room after ``image`` in its block (``image_block_bytes(..., spare)``), or into a block of
     their own where it has too little; lists kept as they are."""
     specs = _array_specs(values)
     if image is not None and _end(specs, image.nbytes) <= image.untyped_storage().nbytes():
@@ -147,19 +147,22 @@ def batch_of(values: dict, image: torch.Tensor | None = None) -> dict:
     return out
 
 
-def image_batch(batch_size: int, crop_size: int, spare: int = 0, block: torch.UntypedStorage | None = None):
-    """(B, 3, S, S) uint8 for a batch's crops, at the start of a block (``_batch_block``, or
-    ``block`` where given: see ``image_block_bytes``) with ``spare`` bytes after it for the
-    batch's other arrays (``batch_of``): the workers write each crop into its slot
-    (``crop_pixels(..., image_out=)``), and the batch crosses to the main process as one block,
-    without another copy."""
-    specs = {"image": ((batch_size, 3, crop_size, crop_size), np.uint8)}
-    return _place(block if block is not None else _batch_block(_end(specs) + spare), 0, specs)["image"]
-
-
 def image_block_bytes(batch_size: int, crop_size: int, spare: int = 0) -> int:
-    """The size of the block ``image_batch`` makes for these arguments."""
-    return _end({"image": ((batch_size, 3, crop_size, crop_size), np.uint8)}) + spare
+    """The size of a block for a batch's crops (``image_batch``) with ``spare`` bytes after them
+    for the batch's other arrays (``batch_of``)."""
+    return _end(_image_specs(batch_size, crop_size)) + spare
+
+
+def image_batch(batch_size: int, crop_size: int, block: torch.UntypedStorage) -> torch.Tensor:
+    """(B, 3, S, S) uint8 for a batch's crops, at the start of ``block`` (``image_block_bytes``
+    long, from ``BlockPool.take``): the workers write each crop into its slot
+    (``crops.render_crop(..., image_out=)``), and the batch crosses to the main process as one
+    block, without another copy."""
+    return _place(block, 0, _image_specs(batch_size, crop_size))["image"]
+
+
+def _image_specs(batch_size: int, crop_size: int) -> dict:
+    return {"image": ((batch_size, 3, crop_size, crop_size), np.uint8)}
 
 
 class BlockPool:
@@ -318,7 +321,6 @@ class _TrainStream(torch.utils.data.IterableDataset):
             raise UsageError(f"weights {cfg.weights}: need one non-negative weight per output")
         self.probs = np.asarray(w, np.float64) / sum(w)
         self.bad = [0]
-        # blocks for the batches in the queue, the main process's current one and the pin thread's
         self.pool = BlockPool(cfg.num_workers, BATCH_BLOCKS_PER_WORKER)
 
     def _raw(self, oi: int, rng: random.Random):
@@ -353,7 +355,7 @@ class _TrainStream(torch.utils.data.IterableDataset):
             image = lease = None
             if in_place:
                 block, lease = self.pool.take(image_block_bytes(cfg.batch_size, cfg.crop_size, spare), wid)
-                image = image_batch(cfg.batch_size, cfg.crop_size, block=block)
+                image = image_batch(cfg.batch_size, cfg.crop_size, block)
             slots = None if image is None else image.numpy()
             samples, pixels, objects, point_rngs = [], [], [], []
             while len(samples) < cfg.batch_size:
@@ -524,7 +526,7 @@ class StreamLoader:
         for _ in range(self.epoch_batches):
             batch = next(self._it)
             self.step += 1
-            yield pool.lend_image(_own_storage(batch))
+            yield _own_storage(pool.lend_image(batch))
 
 
 def make_loader(cfg: LoaderConfig) -> StreamLoader:
