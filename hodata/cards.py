@@ -7,8 +7,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import yaml
-
+from hodata import plainyaml
 from hodata.errors import UsageError
 
 BEGIN, END = "<!-- hodata:counts:begin -->", "<!-- hodata:counts:end -->"
@@ -50,7 +49,7 @@ def parse_card(text: str) -> tuple[dict, str]:
     m = re.match(r"^---\n(.*?)\n---\n(.*)$", text, re.S)
     if not m:
         raise ValueError("no YAML front matter")
-    meta = yaml.safe_load(m.group(1))
+    meta = plainyaml.loads(m.group(1), "card front matter")
     if not isinstance(meta, dict):
         raise ValueError("front matter is not a mapping")
     missing = [k for k in REQUIRED_KEYS if k not in meta]

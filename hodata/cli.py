@@ -107,7 +107,9 @@ def cmd_convert(args) -> int:
         from hodata.conversion.remote_out import staging_dir
 
         remote_out, out = out, staging_dir(out, args.staging)
-    opts = ConvertOptions(out=out, remote_out=remote_out, name=args.name or source.default_name(preset),
+    from hodata.output import check_name
+
+    opts = ConvertOptions(out=out, remote_out=remote_out, name=check_name(source.default_name(preset) if args.name is None else args.name),
                           shard_size=args.shard_size, workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
                           dry_run=args.dry_run, extras=extras, progress=not args.no_progress,
                           image_format=args.image_format, jpeg_quality=args.jpeg_quality, max_side=args.max_side)

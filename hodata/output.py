@@ -21,6 +21,7 @@ evaluation and the benchmarks.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,12 +42,25 @@ CROISSANT = "croissant.json"
 FIXED_FILES = (MANIFEST, INDEX, REJECTS, SHARDINDEX, OBJECTS, OBJECTS_INFO)
 
 
+# A shard name prefix is one plain file-name component: it is joined to the output folder, so a
+# separator or a leading dot would write outside it (``--name ../victim``) or hide the shards.
+PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_name(name: str) -> str:
+    """``name`` if it is a plain shard-name prefix, else UsageError naming the rule."""
+    if not isinstance(name, str) or not PLAIN_NAME.fullmatch(name):
+        raise UsageError(f"--name {name!r}: a shard name must be one plain file name of letters, digits, '.', '_' "
+                         "and '-', starting with a letter or digit (at most 128 characters)")
+    return name
+
+
 def shard_name(name: str, i: int) -> str:
-    return f"{name}-{i:06d}.tar"
+    return f"{check_name(name)}-{i:06d}.tar"
 
 
 def stats_name(name: str, i: int) -> str:
-    return f"{name}-{i:06d}_stats.json"
+    return f"{check_name(name)}-{i:06d}_stats.json"
 
 
 def read_manifest(d) -> dict:

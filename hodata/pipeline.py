@@ -30,6 +30,7 @@ from pathlib import Path
 
 import yaml
 
+from hodata import plainyaml
 from hodata.errors import UsageError
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
@@ -40,7 +41,9 @@ def load(path, overrides: dict | None = None) -> dict:
     if not path.is_file():
         raise UsageError(f"{path}: pipeline file not found")
     try:
-        doc = yaml.safe_load(path.read_text())
+        doc = plainyaml.loads(path.read_text(), str(path))
+    except plainyaml.YamlRefused as e:
+        raise UsageError(str(e)) from None
     except yaml.YAMLError as e:
         raise UsageError(f"{path}: not valid YAML ({e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("stages"), list):

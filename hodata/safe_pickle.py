@@ -6,9 +6,12 @@ models) hold only dicts, lists, strings, numbers and numpy arrays, so everything
 refused before it can run.
 
 * Allowed always: numpy array/scalar/dtype reconstruction (under both the NumPy 1 module
-  ``numpy.core`` and NumPy 2's ``numpy._core``), ``copyreg._reconstructor`` (how protocol 0-1
-  pickles rebuild an ndarray), ``_codecs.encode`` for latin-1 only (how Python 3 protocol-2
-  pickles store bytes) and the harmless builtins ``set frozenset slice complex object``.
+  ``numpy.core`` and NumPy 2's ``numpy._core``) from the pickle's own bytes — ``numpy.ndarray``
+  resolves to a token only ``_reconstruct`` accepts, with the empty placeholder shape, so a
+  pickle can neither allocate an array it holds no data for nor make a strided view;
+  ``copyreg._reconstructor`` for stubbed classes only (how protocol 0-1 pickles rebuild class
+  instances), ``_codecs.encode`` for latin-1 only (how Python 3 protocol-2 pickles store bytes)
+  and the harmless builtins ``set frozenset slice complex object``.
 * ``stub_modules``: module prefixes (e.g. ``"chumpy"``) whose classes become inert
   :class:`Stub` records of their pickled state, for callers that resolve them themselves.
 * ``extra``: a mapping ``(module, name) -> object`` of further allowed globals.
@@ -22,7 +25,9 @@ such dtypes.
 After loading, the result is walked once per distinct object (shared references are visited
 once, so a few hundred bytes of nested references cannot make the walk exponential), within
 limits on depth and on the number of objects: anything but plain containers, numbers, strings,
-bytes, numeric numpy arrays and stubs is refused as well.
+bytes, numeric numpy arrays and stubs is refused as well, and so is more than
+``MAX_ARRAY_ELEMENTS`` elements in one array or ``MAX_FILE_ELEMENTS`` in the whole result (shared
+references expanded: a list of a million references to one large array is as large as a copy).
 """
 
 from __future__ import annotations
@@ -103,15 +108,13 @@ def _allowed_global(module: str, name: str):
     if module in ("builtins", "__builtin__") and name in _ALLOWED_BUILTINS:
         return _ALLOWED_BUILTINS[name]
     if module in ("copyreg", "copy_reg") and name == "_reconstructor":
-        import copyreg
-
-        return copyreg._reconstructor
+        return _safe_object_reconstructor
     if module == "_codecs" and name == "encode":
         return _latin1_encode
     if module == "numpy" and name == "dtype":
         return _safe_dtype
     if module == "numpy" and name == "ndarray":  # only as the class argument of _reconstruct
-        return np.ndarray
+        return NDARRAY_TOKEN
     for prefix in ("numpy.core.", "numpy._core."):
         if module.startswith(prefix):
             sub = module[len(prefix):]
@@ -124,10 +127,35 @@ def _allowed_global(module: str, name: str):
     return None
 
 
+class _NdarrayToken:
+    """What ``numpy.ndarray`` resolves to inside a pickle: a name ``_reconstruct`` accepts, not the
+    class. The class itself is a constructor — ``ndarray((10**10,), 'f8')`` allocates without
+    data, ``ndarray(shape, dtype, buffer, 0, (0,))`` makes a huge zero-stride view of a few
+    bytes — so a pickle may never call it; an array's elements must come from the pickle's own
+    bytes (BUILD state or a protocol-5 buffer)."""
+
+    def __repr__(self):
+        return "<numpy.ndarray (reconstruction only)>"
+
+
+NDARRAY_TOKEN = _NdarrayToken()
+
+
 def _safe_reconstruct(cls, shape, typecode):
-    if cls is not np.ndarray:
+    if cls is not NDARRAY_TOKEN:
         raise UnsafePickleError(f"numpy _reconstruct of {getattr(cls, '__name__', cls)!r} is not allowed")
+    # numpy pickles an empty placeholder ((0,)) and fills it from the BUILD state's bytes; any
+    # other shape would allocate uninitialised memory the pickle never paid for.
+    if not isinstance(shape, tuple) or not all(isinstance(n, int) and n >= 0 for n in shape) or 0 not in shape:
+        raise UnsafePickleError(f"numpy _reconstruct with shape {shape!r}: only the empty placeholder is allowed")
     return _numpy_core().multiarray._reconstruct(np.ndarray, shape, typecode)
+
+
+def _safe_object_reconstructor(cls, base, state):
+    """copyreg._reconstructor (how protocol 0-1 pickles rebuild plain class instances) for stubs only."""
+    if not (isinstance(cls, type) and issubclass(cls, Stub)) or base is not object:
+        raise UnsafePickleError(f"copyreg._reconstructor of {getattr(cls, '__name__', cls)!r} is not allowed")
+    return object.__new__(cls)
 
 
 class RestrictedUnpickler(pickle._Unpickler):
@@ -183,6 +211,10 @@ _PLAIN = (str, bytes, int, float, bool, complex, type(None))
 MAX_DEPTH = 100
 MAX_PICKLE_BYTES = 512 << 20  # MANO files are ~ 20 MB, meta pickles a few kB
 MAX_EXPANDED = 10_000_000
+# Array elements, counted with shared references expanded: per array and per file. The largest
+# legitimate pickles (MANO models ~1.2 M elements, ShapeNet caches a few million) sit far below.
+MAX_ARRAY_ELEMENTS = 64_000_000
+MAX_FILE_ELEMENTS = 128_000_000
 
 
 def _children(x) -> list:
@@ -204,6 +236,7 @@ def check_plain(obj, source: str = "pickle", max_expanded: int = MAX_EXPANDED) -
     refused beyond ``max_expanded`` nodes — a few hundred bytes of ``x = [x, x]`` describe 2^60.
     Reference cycles and nesting deeper than ``MAX_DEPTH`` are refused too."""
     expanded: dict[int, int] = {}
+    elements: dict[int, int] = {}  # array elements under each object, shared references expanded
     open_: set[int] = set()
     stack = [(obj, 0, False)]
     while stack:
@@ -213,11 +246,16 @@ def check_plain(obj, source: str = "pickle", max_expanded: int = MAX_EXPANDED) -
         i = id(x)
         if finish:
             open_.discard(i)
-            n = 1 + sum(expanded.get(id(c), 1) for c in _children(x))
+            kids = _children(x)
+            n = 1 + sum(expanded.get(id(c), 1) for c in kids)
             if n > max_expanded:
                 raise UnsafePickleError(f"{source}: more than {max_expanded} objects once shared references "
                                         "are expanded")
-            expanded[i] = n
+            e = sum(elements.get(id(c), 0) for c in kids)
+            if e > MAX_FILE_ELEMENTS:
+                raise UnsafePickleError(f"{source}: more than {MAX_FILE_ELEMENTS} array elements once shared "
+                                        "references are expanded")
+            expanded[i], elements[i] = n, e
             continue
         if i in expanded:
             continue
@@ -225,7 +263,10 @@ def check_plain(obj, source: str = "pickle", max_expanded: int = MAX_EXPANDED) -
             raise UnsafePickleError(f"{source}: nesting deeper than {MAX_DEPTH}")
         if isinstance(x, (np.generic, np.ndarray)):
             check_dtype(x.dtype, source)
-            expanded[i] = 1
+            if isinstance(x, np.ndarray):
+                if x.size > MAX_ARRAY_ELEMENTS:
+                    raise UnsafePickleError(f"{source}: an array of {x.size} elements (limit {MAX_ARRAY_ELEMENTS})")
+            expanded[i], elements[i] = 1, int(x.size) if isinstance(x, np.ndarray) else 1
             continue
         if not isinstance(x, (Stub, dict, list, tuple, set, frozenset)):
             raise UnsafePickleError(f"{source}: holds a {type(x).__name__}, which is not plain data")

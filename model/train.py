@@ -90,8 +90,20 @@ def check_config(cfg: dict) -> dict:
     return cfg
 
 
+def read_yaml_config(path, text: str | None = None) -> dict:
+    """A config file's mapping through hodata's one YAML reader (no aliases, bounded size)."""
+    from hodata import plainyaml
+
+    try:
+        return plainyaml.loads(Path(path).read_text() if text is None else text, str(path))
+    except plainyaml.YamlRefused as e:
+        raise ConfigError(str(e)) from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+
+
 def load_config(path) -> dict:
-    return check_config(yaml.safe_load(Path(path).read_text()))
+    return check_config(read_yaml_config(path))
 
 
 def mano_model(cfg: dict):
@@ -390,12 +402,12 @@ def main(argv=None) -> int:
         print(f"hodata.model.train: error: --config {a.config}: not found", file=sys.stderr)
         return 2
     try:
-        cfg = yaml.safe_load(a.config.read_text())
+        cfg = read_yaml_config(a.config)
         if not isinstance(cfg, dict):
             raise ConfigError(f"{a.config}: not a YAML mapping")
         for kv in a.set:
             k, _, v = kv.partition("=")
-            cfg[k] = yaml.safe_load(v)
+            cfg[k] = read_yaml_config(f"--set {k}", v)
         res = train(check_config(cfg), progress=not a.no_progress)
     except ConfigError as e:
         print(f"hodata.model.train: error: {e}", file=sys.stderr)

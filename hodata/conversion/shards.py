@@ -66,6 +66,10 @@ class _HashingFile:
 def write_shard(job: ShardJob) -> dict:
     """Write shard ``job.index`` (runs in a worker). Returns its stats without rows and rejects."""
     final = job.opts.out / shard_name(job.opts.name, job.index)
+    # Every file a conversion writes lies directly in the output folder (the name is checked,
+    # this keeps it so whatever builds ConvertOptions).
+    if final.parent != job.opts.out:
+        raise ValueError(f"shard {final} would be written outside the output {job.opts.out}")
     tmp = temp_path(final)
     try:
         return _write(job, final, tmp)

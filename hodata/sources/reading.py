@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from hodata import images, safe_pickle
+from hodata import images, plainyaml, safe_pickle
 from hodata.errors import SampleError
 from hodata.files import read_regular_file
 
@@ -75,15 +75,10 @@ def checked_array(mapping: dict, key: str, shapes, where) -> np.ndarray:
     return a
 
 
-# The safe loader (plain data only), through libyaml when PyYAML has it: the same objects, parsed
-# several times faster (every DexYCB sequence and camera has its YAML file).
-_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-
-
 def read_yaml(path: Path) -> dict:
     """A YAML mapping (safe loader: plain data only) from a regular file."""
     try:
-        data = yaml.load(read_regular_file(path, MAX_FILE_BYTES), Loader=_YAML_LOADER)  # noqa: S506 - a safe loader
+        data = plainyaml.loads(read_regular_file(path, MAX_FILE_BYTES), str(path))
     except FileNotFoundError:
         raise SampleError(f"missing {path}") from None
     except ValueError as e:  # not a regular file, or too large

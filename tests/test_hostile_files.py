@@ -1,0 +1,192 @@
+"""Hostile inputs of the third red-team round: shard names that escape the output, YAML alias
+bombs in recipes and configs, pickles that build arrays from nothing. Each hostile file is built
+here; each case must end in one clear line and exit 2 (or a rejected sample), within bounds."""
+
+import pickle
+import resource
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from helpers import one_line_error, run_hodata
+
+from hodata import plainyaml, safe_pickle
+
+
+@pytest.mark.parametrize("name", ["../victim", "sub/x", "/tmp/abs", ".hidden", "a b", "", "x" * 200, "..", "a\\b"])
+def test_convert_refuses_a_name_that_is_not_one_plain_component(meta_tree, tmp_path, name):
+    out = tmp_path / "out"
+    victim = tmp_path / "victim-000000.tar"
+    victim.write_bytes(b"the user's own file")
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", meta_tree, "--split", "s0-val", "--out", out,
+                   "--name", name, "--dry-run", "--no-progress")
+    assert p.returncode == 2, p.stderr
+    assert "--name" in one_line_error(p)
+    assert victim.read_bytes() == b"the user's own file"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["victim-000000.tar"]  # nothing written anywhere
+
+
+def test_plain_names_are_accepted_and_the_shards_carry_them(dex_tree, tmp_path):
+    out = tmp_path / "out"
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", out,
+               "--name", "my.set_v2-A", "--shard-size", "100", "--no-progress", check=0)
+    assert sorted(p.name for p in out.glob("*.tar")) == ["my.set_v2-A-000000.tar", "my.set_v2-A-000001.tar"]
+
+
+def test_shard_names_cannot_be_built_outside_the_output():
+    from hodata.errors import UsageError
+    from hodata.output import shard_name, stats_name
+
+    assert shard_name("dexycb-s0-val", 3) == "dexycb-s0-val-000003.tar"
+    for bad in ("../x", "a/b", ".x"):
+        with pytest.raises(UsageError):
+            shard_name(bad, 0)
+        with pytest.raises(UsageError):
+            stats_name(bad, 0)
+
+
+def _alias_bomb(levels: int = 9, width: int = 9) -> str:
+    """``levels`` nested anchors of ``width`` references each: width**levels leaves (387 M here)."""
+    lines = ["a0: &a0 [" + ",".join(["x"] * width) + "]"]
+    for k in range(1, levels):
+        lines.append(f"a{k}: &a{k} [" + ",".join([f"*a{k - 1}"] * width) + "]")
+    return "\n".join(lines) + "\n"
+
+
+def _limited(cmd, cwd=None, seconds=60, mem_bytes=2 << 30):
+    """Run a command with a CPU-time and address-space limit; a hang or a blow-up fails the test."""
+    def limits():
+        resource.setrlimit(resource.RLIMIT_CPU, (seconds, seconds))
+        resource.setrlimit(resource.RLIMIT_AS, (mem_bytes, mem_bytes))
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, preexec_fn=limits, timeout=seconds * 2)
+
+
+def test_recipe_with_an_alias_bomb_is_refused_at_once(tmp_path):
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(_alias_bomb() + "name: *a8\nstages: []\n")
+    assert len(recipe.read_bytes()) < 500
+    p = _limited([sys.executable, "-m", "hodata", "pipeline", "run", str(recipe)], seconds=30)
+    assert p.returncode == 2, p.stderr
+    line = one_line_error(p)
+    assert "aliases" in line and str(recipe) in line
+
+
+def test_training_config_with_an_alias_bomb_is_refused_at_once(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(_alias_bomb() + "name: *a8\nout: x\ntrain: []\n")
+    p = _limited([sys.executable, "-m", "hodata.model.train", "--config", str(cfg)], seconds=60, mem_bytes=6 << 30)
+    assert p.returncode == 2, p.stderr
+    assert "Traceback" not in p.stderr
+    assert "aliases" in p.stderr.strip().splitlines()[-1]
+
+
+def test_dataset_yaml_with_an_alias_is_a_sample_error(tmp_path):
+    from hodata.errors import SampleError
+    from hodata.sources.reading import read_yaml
+
+    f = tmp_path / "meta.yml"
+    f.write_text("serials: &s ['1', '2']\nagain: *s\n")
+    with pytest.raises(SampleError, match="aliases"):
+        read_yaml(f)
+    f.write_text("serials: ['1', '2']\nnote: 'a * and a & in a string are fine'\n")
+    assert read_yaml(f)["serials"] == ["1", "2"]
+
+
+def test_plain_yaml_size_limit():
+    with pytest.raises(plainyaml.YamlRefused, match="limit"):
+        plainyaml.loads("a: " + "x" * (plainyaml.MAX_BYTES + 1))
+    assert plainyaml.loads("a: [1, 2]") == {"a": [1, 2]}
+
+
+# --- pickles that build arrays from nothing -----------------------------------------------------
+def _pk(body: bytes) -> bytes:
+    """A protocol-2 pickle: PROTO 2 + body + STOP."""
+    return b"\x80\x02" + body + b"."
+
+
+def _global(module: str, name: str) -> bytes:
+    return b"c" + module.encode() + b"\n" + name.encode() + b"\n"
+
+
+def _tuple(*items: bytes) -> bytes:
+    return b"(" + b"".join(items) + b"t"
+
+
+def _int(n: int) -> bytes:
+    return b"I" + str(n).encode() + b"\n"
+
+
+def _str(s: str) -> bytes:
+    return b"X" + len(s).to_bytes(4, "little") + s.encode()
+
+
+def test_calling_ndarray_directly_is_refused():
+    # numpy.ndarray((4000000000,), 'f4'): 16 GB of uninitialised memory from 43 bytes
+    huge = _pk(_global("numpy", "ndarray") + _tuple(_tuple(_int(4_000_000_000)), _str("f4")) + b"R")
+    assert len(huge) < 60
+    small = _pk(_global("numpy", "ndarray") + _tuple(_tuple(_int(8), _int(3)), _str("f4")) + b"R")
+    for data in (huge, small):
+        with pytest.raises(pickle.UnpicklingError):
+            safe_pickle.loads(data, source="meta.pkl")
+
+
+def test_reconstruct_with_a_large_placeholder_is_refused():
+    core = "numpy._core.multiarray" if hasattr(np, "_core") else "numpy.core.multiarray"
+    data = _pk(_global(core, "_reconstruct") + _tuple(_global("numpy", "ndarray"), _tuple(_int(2_000_000_000)),
+                                                      b"U\x01b") + b"R")
+    with pytest.raises(safe_pickle.UnsafePickleError, match="placeholder"):
+        safe_pickle.loads(data, source="meta.pkl")
+
+
+def test_copyreg_reconstructor_cannot_build_arrays():
+    data = _pk(_global("copyreg", "_reconstructor") + _tuple(_global("numpy", "ndarray"), _global("numpy", "ndarray"),
+                                                            _tuple(_int(1_000_000_000))) + b"R")
+    with pytest.raises(pickle.UnpicklingError):
+        safe_pickle.loads(data, source="meta.pkl")
+
+
+def test_real_arrays_still_load_in_every_protocol():
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    for proto in (0, 1, 2, 4, 5):
+        back = safe_pickle.loads(pickle.dumps({"x": a, "y": [a[0], np.int64(3)]}, protocol=proto))
+        np.testing.assert_array_equal(back["x"], a)
+        np.testing.assert_array_equal(back["y"][0], a[0])
+
+
+def test_element_budget_counts_shared_references():
+    a = np.zeros(1_000_000, np.float32)  # 4 MB pickled once
+    data = pickle.dumps([a] * 200, protocol=2)  # 200 M elements once expanded
+    assert len(data) < 5_000_000
+    with pytest.raises(safe_pickle.UnsafePickleError, match="array elements"):
+        safe_pickle.loads(data)
+    assert len(safe_pickle.loads(pickle.dumps([a] * 20, protocol=2))) == 20
+
+
+def test_ho3d_meta_with_a_dataless_array_is_a_rejected_sample(tmp_path):
+    """The converter's view: a meta pickle calling ndarray is a rejected sample, named with its file."""
+    from hodata.errors import SampleError
+    from hodata.sources.reading import load_pickle_dict
+
+    f = tmp_path / "0000.pkl"
+    f.write_bytes(_pk(b"}" + _str("handJoints3D") + _global("numpy", "ndarray")
+                      + _tuple(_tuple(_int(21), _int(3)), _str("f4")) + b"Rs"))
+    with pytest.raises(SampleError, match="0000.pkl"):
+        load_pickle_dict(f)
+
+
+def test_hostile_pickle_in_a_subprocess_stays_within_memory(tmp_path):
+    f = tmp_path / "m.pkl"
+    f.write_bytes(_pk(_global("numpy", "ndarray") + _tuple(_tuple(_int(4_000_000_000)), _str("f8")) + b"R"))
+    code = textwrap.dedent(f"""
+        import pickle
+        from hodata import safe_pickle
+        try:
+            safe_pickle.load({str(f)!r})
+        except pickle.UnpicklingError as e:
+            print("refused:", e)
+    """)
+    p = _limited([sys.executable, "-c", code], seconds=30, mem_bytes=1 << 30)
+    assert p.returncode == 0 and "refused:" in p.stdout and "m.pkl" in p.stdout, p.stderr
