@@ -8,6 +8,7 @@ the decode of one rectangle of a JPEG (the training crop's source pixels).
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 
@@ -69,6 +70,20 @@ def image_size(data: bytes) -> tuple[int, int]:
     return _jpeg_size(data)
 
 
+# The largest image hodata decodes, in pixels (width x height). The datasets' images are at most
+# 1920 x 1080 (FHB); a header declaring 60000 x 60000 costs libjpeg gigabytes and tens of seconds
+# before the first pixel, so it is refused from the header alone. $HODATA_MAX_IMAGE_PIXELS
+# raises or lowers the budget.
+MAX_IMAGE_PIXELS = int(os.environ.get("HODATA_MAX_IMAGE_PIXELS", 64_000_000))
+
+
+def check_pixel_budget(width: int, height: int) -> None:
+    """SampleError when a declared size is over ``MAX_IMAGE_PIXELS``."""
+    if width * height > MAX_IMAGE_PIXELS:
+        raise SampleError(f"image declares {width}x{height} pixels, over the {MAX_IMAGE_PIXELS:,}-pixel budget "
+                          "(HODATA_MAX_IMAGE_PIXELS)")
+
+
 def check_complete(data: bytes) -> None:
     """Raise SampleError if the file is visibly truncated (no EOI / IEND at the end)."""
     fmt = image_format(data)
@@ -91,6 +106,7 @@ def probe(data: bytes) -> tuple[str, int, int]:
     w, h = image_size(data)
     if w <= 0 or h <= 0:
         raise SampleError(f"image has invalid size {w}x{h}")
+    check_pixel_budget(w, h)
     return fmt, w, h
 
 
@@ -169,6 +185,10 @@ def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, 
     if _jpegregion is None or not is_jpeg(data):
         return None
     try:
+        check_pixel_budget(*image_size(data))
+    except SampleError:
+        return None  # decode() then refuses it with the reason
+    try:
         buf, x, y, w, h = _jpegregion.decode_region(data, *box, size[0], size[1], denom)
     except ValueError:
         return None
@@ -178,7 +198,14 @@ def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, 
 def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """Decode image bytes as OpenCV does (BGR for colour; ``flags`` are OpenCV's read flags);
     SampleError if undecodable. A full-size JPEG read goes through libjpeg-turbo directly
-    (simplejpeg) when it can: bit-identical to OpenCV's result (tests/test_images.py), faster."""
+    (simplejpeg) when it can: bit-identical to OpenCV's result (tests/test_images.py), faster.
+    An image whose header declares more than ``MAX_IMAGE_PIXELS`` is refused before decoding."""
+    try:
+        size = image_size(data)
+    except SampleError:
+        size = None  # no readable size header: the decoder decides (and names the error)
+    if size is not None:
+        check_pixel_budget(*size)
     if simplejpeg is not None and is_jpeg(data):
         arr = _decode_jpeg(data, flags)
         if arr is not None:

@@ -20,8 +20,9 @@ from ``hodata.ranks``.
   valid one — documented, not an error).
 * **eval**: map-style over ``index.parquet``: every sample exactly once, in index order; rank r
   of W takes the r-th contiguous block (blocks differ in size by at most one sample).
-* ``flip_left`` mirrors left hands into right ones (image, 3D targets and K; ``flipped`` says
-  which), so one right-hand MANO model serves all data.
+* ``flip_left`` (on by default, as the model trains one right-hand MANO model) mirrors left
+  hands into right ones (image, 3D targets and K; ``flipped`` says which); ``flip_left=False``
+  keeps every sample as stored.
 * A sample that fails to read or decode is skipped, counted (``loader.bad_samples`` in-process,
   ``bad_samples`` in each batch from workers) and logged; the epoch goes on.
 """
@@ -67,7 +68,7 @@ class LoaderConfig:
     scale_clip: tuple = (0.7, 1.3)
     rotation: float = math.pi           # uniform in [-rotation, rotation] about the camera axis
     color_jitter: tuple = (0.5, 0.5, 0.5, 0.15)  # brightness, contrast, saturation, hue
-    flip_left: bool = False             # mirror left hands into right ones (one right-hand MANO model)
+    flip_left: bool = True              # mirror left hands into right ones (one right-hand MANO model)
     object_points: int = 600
     shuffle_buffer: int = 1000
     seed: int = 0

@@ -8,6 +8,27 @@ import difflib
 from dataclasses import asdict, dataclass, field, fields
 
 EXCHANGES = ("agcn", "gcn", "spiral", "naive", "none")
+# The fields that take one of a few words, and the words.
+CHOICES = {"exchange": EXCHANGES, "neighbourhood": ("sigmoid", "literal"), "aggregate": ("features", "positions"),
+           "message_into": ("current", "encoder"), "global_rotation": ("axis_angle", "6d"),
+           "asso_balance": ("gradient", "fixed"), "mano_tips": ("manopth", "ho3d_v2")}
+
+
+def check_value(value, annotation: str, where: str):
+    """``value`` if it fits a dataclass field's annotation ("int", "float | None", "tuple", ...),
+    else ValueError naming ``where``, the value and the expected type. bool is not an int here,
+    and an int is a float."""
+    ok = {"int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+          "float": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+          "bool": lambda v: isinstance(v, bool), "str": lambda v: isinstance(v, str),
+          "None": lambda v: v is None, "list": lambda v: isinstance(v, (list, tuple)),
+          "tuple": lambda v: isinstance(v, (list, tuple)), "dict": lambda v: isinstance(v, dict)}
+    kinds = [k.strip() for k in str(annotation).split("|")]
+    if any(k in ok and ok[k](value) for k in kinds) or not any(k in ok for k in kinds):
+        return value
+    names = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string", "None": "null",
+             "list": "a list", "tuple": "a list", "dict": "a mapping"}
+    raise ValueError(f"{where}: {value!r} is not {' or '.join(names[k] for k in kinds if k in names)}")
 
 
 @dataclass
@@ -31,12 +52,24 @@ class ModelConfig:
     aggregate: str = "features"
     spiral_length: int = 9           # vertices per spiral sequence (exchange: spiral)
     # Messages are LayerNorm-bounded (unit variance over the 512 channels) and scaled by a learned
-    # per-branch gate starting at exchange_gate_init; bounded_messages: false is the unbounded FC
-    # of the first implementation (kept to reproduce its failure).
+    # per-branch gate starting at exchange_gate_init. bounded_messages: false drops the LayerNorm
+    # only (every exchange kind, naive included): the message is the bare FC output, still times
+    # the gate — the first implementation's unbounded message with the gate kept (set
+    # exchange_gate_init: 1.0 as well for its exact form, r + φ).
     bounded_messages: bool = True
     exchange_gate_init: float = 0.1
+    # Per-vertex channels of the history before the FC to 512 (a factorised N·F -> 512 map:
+    # 3.2 M weights a branch instead of 25.5 M); null = the full flattened N x F history.
+    message_width: int | None = 8
+    # Where a message goes: "current" (r^{t+1} = r^t + γφ^t, each iteration building on the last)
+    # or "encoder" (every message added to the encoder's r^0).
+    message_into: str = "current"
     feature_size: int = 512          # size of r (ResNet-18 pooled feature)
     mano_hidden: tuple = (1024, 256)
+    # How the hand estimator regresses MANO's global rotation: "axis_angle" (3 values, fed to
+    # MANO as its global pose — the paper's 3 + 45 + 10) or "6d" (a continuous 6-D rotation
+    # applied about the root; axis-angle wraps at π, which regression handles badly).
+    global_rotation: str = "axis_angle"
     atlas_points: int = 642          # icosphere subdivision 3: 642 vertices, 1280 faces
     atlas_scale: float = 0.2         # AtlasNet output x 0.2 m (obman_train: x 200 mm)
     object_classes: int = 8          # O of the associative loss (8 ObMan categories, 20 DexYCB, ...)
@@ -46,6 +79,11 @@ class ModelConfig:
     # (only with asso_temperature: null).
     asso_temperature: float | None = 0.1
     asso_scaled: bool = False
+    # How L_asso is weighed: "gradient" (default) sets its weight every step so that its gradient
+    # on the messages is asso_share x the reconstruction terms' there (see model/losses.py);
+    # "fixed" uses loss_weights["asso"].
+    asso_balance: str = "gradient"
+    asso_share: float = 0.1
     # Weights of the summed loss. The reconstruction terms are mm² (obman_train's units, ~1e2-1e4
     # during training); the associative term lies in [0, B], so it carries a weight that makes its
     # gradient count next to them.
@@ -64,11 +102,16 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         d = dict(d or {})
-        known = {f.name for f in fields(cls)}
-        for k in d:
+        known = {f.name: f for f in fields(cls)}
+        for k, v in d.items():
             if k not in known:
                 close = difflib.get_close_matches(k, known, n=1)
                 raise ValueError(f"model.{k}: unknown model option" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            check_value(v, known[k].type, f"model.{k}")
+            if k in CHOICES and v not in CHOICES[k]:
+                close = difflib.get_close_matches(str(v), CHOICES[k], n=1)
+                raise ValueError(f"model.{k} {v!r}: expected one of {', '.join(CHOICES[k])}"
+                                 + (f" (did you mean {close[0]!r}?)" if close else ""))
         if "mano_hidden" in d:
             d["mano_hidden"] = tuple(d["mano_hidden"])
         if "loss_weights" in d:

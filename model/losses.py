@@ -72,16 +72,40 @@ def association_stats(P: torch.Tensor) -> dict:
     return {"asso_row_max": P.max(1).values.mean(), "asso_entropy": ent.mean()}
 
 
+def _norm(grads) -> torch.Tensor:
+    return torch.sqrt(sum((g.float() ** 2).sum() for g in grads if g is not None))
+
+
 def total_loss(out: dict, batch: dict, cfg) -> tuple[torch.Tensor, dict]:
     """Weighted sum of the terms and the terms themselves (detached tensors: converting them to
-    floats is left to the caller, so a training step need not wait for the device)."""
+    floats is left to the caller, so a training step need not wait for the device).
+
+    With ``cfg.asso_balance == "gradient"`` (the default) the associative term's weight is set
+    each training step so that its gradient on the messages Φ = [φ_hand; φ_obj] has
+    ``cfg.asso_share`` times the norm of the reconstruction terms' gradient there: the share the
+    term has in what the messages learn stays the same whatever the units, the batch size, the
+    seed or the stage of training (a fixed weight on mm² losses gave shares from 5e-5 to 5e-3 at
+    initialisation and far more late in training). ``"fixed"`` uses ``loss_weights["asso"]``."""
     w = cfg.loss_weights
     terms = hand_losses(out["hand"], batch)
     terms["object"] = object_loss(out["obj"], batch)
+    rec = sum(w.get(k, 1.0) * v for k, v in terms.items())
     stats = {}
     if out["phi_hand"] is not None and w.get("asso", 0):
         P = association_matrix(out["phi_hand"], out["phi_obj"], cfg.asso_temperature, cfg.asso_scaled)
-        terms["asso"] = associative_loss(None, None, cfg.object_classes, P=P)
+        asso = associative_loss(None, None, cfg.object_classes, P=P)
+        terms["asso"] = asso
         stats = association_stats(P)
-    total = sum(w.get(k, 1.0) * v for k, v in terms.items())
+        phis = [out["phi_hand"], out["phi_obj"]]
+        weight = torch.as_tensor(float(w["asso"]), device=asso.device)
+        if torch.is_grad_enabled() and asso.requires_grad:
+            g_rec = _norm(torch.autograd.grad(rec, phis, retain_graph=True, allow_unused=True))
+            g_asso = _norm(torch.autograd.grad(asso, phis, retain_graph=True, allow_unused=True))
+            if getattr(cfg, "asso_balance", "fixed") == "gradient":
+                weight = (cfg.asso_share * g_rec / g_asso.clamp_min(1e-12)).detach()
+            stats["asso_weight"] = weight.detach()
+            stats["asso_grad_share"] = (weight * g_asso / g_rec.clamp_min(1e-12)).detach()
+        total = rec + weight * asso
+    else:
+        total = rec
     return total, {**{k: v.detach() for k, v in terms.items()}, **stats}

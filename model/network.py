@@ -21,10 +21,14 @@ class HandEstimator(nn.Module):
         super().__init__()
         h1, h2 = cfg.mano_hidden
         self.mlp = nn.Sequential(nn.Linear(cfg.feature_size, h1), nn.ReLU(), nn.Linear(h1, h2), nn.ReLU())
-        self.pose = nn.Linear(h2, 48)
+        self.six_d = cfg.global_rotation == "6d"
+        self.pose = nn.Linear(h2, 48 + (3 if self.six_d else 0))
         self.shape = nn.Linear(h2, 10)
         nn.init.zeros_(self.pose.weight)   # start at the flat hand
         nn.init.zeros_(self.pose.bias)
+        if self.six_d:
+            with torch.no_grad():
+                self.pose.bias[:6] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # the identity rotation
         nn.init.zeros_(self.shape.weight)
         nn.init.zeros_(self.shape.bias)
         from hodata import conventions
@@ -34,9 +38,28 @@ class HandEstimator(nn.Module):
     def forward(self, r):
         z = self.mlp(r)
         pose, betas = self.pose(z), self.shape(z)
-        verts, joints = self.mano(pose, betas)
+        if not self.six_d:
+            verts, joints = self.mano(pose, betas)
+            root = joints[:, :1]
+            return {"verts": verts - root, "joints": joints - root, "pose": pose, "betas": betas}
+        # The global rotation as a 6-D rotation (two columns, Gram-Schmidt): root-relative MANO
+        # output with a zero global rotation, rotated about the root — the same hand as MANO with
+        # that rotation as its global pose (the global rotation moves the whole hand rigidly about
+        # joint 0 and no pose-corrective depends on it), without axis-angle's wrap-around at π.
+        R = rotation_6d(pose[:, :6])
+        verts, joints = self.mano(torch.cat([torch.zeros_like(pose[:, :3]), pose[:, 6:]], 1), betas)
         root = joints[:, :1]
-        return {"verts": verts - root, "joints": joints - root, "pose": pose, "betas": betas}
+        return {"verts": (verts - root) @ R.transpose(1, 2), "joints": (joints - root) @ R.transpose(1, 2),
+                "pose": pose, "betas": betas, "global_rotation": R}
+
+
+def rotation_6d(x: torch.Tensor) -> torch.Tensor:
+    """(B, 6) -> (B, 3, 3): the rotation whose first two columns are the Gram-Schmidt
+    orthonormalisation of x[:, :3] and x[:, 3:] (Zhou et al., CVPR 2019)."""
+    a, b = x[:, :3], x[:, 3:]
+    c1 = nn.functional.normalize(a, dim=1)
+    c2 = nn.functional.normalize(b - (c1 * b).sum(1, keepdim=True) * c1, dim=1)
+    return torch.stack([c1, c2, torch.cross(c1, c2, dim=1)], dim=2)
 
 
 class ObjectDecoder(nn.Module):
@@ -61,10 +84,13 @@ class ObjectDecoder(nn.Module):
         self.atlas_scale = cfg.atlas_scale
 
     def forward(self, r):
-        B = r.shape[0]
-        t = self.template.expand(B, -1, -1)
-        x = torch.cat([t, r[:, :, None].expand(-1, -1, t.shape[2])], dim=1)
-        shape = (self.net(x) * self.atlas_scale).transpose(1, 2)          # (B, 642, 3)
+        # The first 1x1 conv sees concat(xyz, r) with r the same at every template point, so
+        # W·[xyz; r] + b = W_xyz·xyz + (W_r·r + b): the r half is computed once per sample, not
+        # 642 times (the same values as the conv over the concatenation, ~2.5x less work).
+        first = self.net[0]
+        w = first.weight[:, :, 0]
+        y = (w[:, :3] @ self.template)[None] + (r @ w[:, 3:].T + first.bias)[:, :, None]   # (B, C, 642)
+        shape = (self.net[1:](y) * self.atlas_scale).transpose(1, 2)                      # (B, 642, 3)
         verts = self.scale(r)[:, :, None] * shape + self.trans(r)[:, None, :]
         return {"verts": verts}
 
@@ -73,13 +99,14 @@ class EmbeddingExchange(nn.Module):
     """The naïve collaborative baseline's message: an MLP of the other branch's 512-d feature
     (no mesh in between), bounded like the graph layers' messages."""
 
-    def __init__(self, size: int):
+    def __init__(self, size: int, bounded: bool = True):
         super().__init__()
         self.mlp = nn.Sequential(nn.Linear(size, size), nn.ReLU(), nn.Linear(size, size))
+        self.bounded = bounded
 
     def forward(self, r, history=None):
         phi = self.mlp(r)
-        return nn.functional.layer_norm(phi, phi.shape[-1:]), None
+        return (nn.functional.layer_norm(phi, phi.shape[-1:]) if self.bounded else phi), None
 
 
 class CollaborativeNet(nn.Module):
@@ -108,20 +135,22 @@ class CollaborativeNet(nn.Module):
             self.gate_obj = nn.Parameter(torch.tensor(float(cfg.exchange_gate_init)))
 
     def _message_layers(self, cfg: ModelConfig):
-        kind, size, bounded = self.exchange, cfg.feature_size, cfg.bounded_messages
+        kind, size, bounded, mw = self.exchange, cfg.feature_size, cfg.bounded_messages, cfg.message_width
         if kind == "naive":
-            return EmbeddingExchange(size), EmbeddingExchange(size)
+            return EmbeddingExchange(size, bounded), EmbeddingExchange(size, bounded)
         hand_faces = self.hme.mano.faces.cpu().numpy()
         obj_faces = self.ome.faces.cpu().numpy()
         n_obj = cfg.atlas_points
         if kind == "agcn":
             kw = dict(out_size=size, heads=cfg.heads, node_features=cfg.node_features, bounded=bounded,
-                      neighbourhood=cfg.neighbourhood, threshold=cfg.threshold, aggregate=cfg.aggregate)
+                      neighbourhood=cfg.neighbourhood, threshold=cfg.threshold, aggregate=cfg.aggregate,
+                      message_width=mw)
             return AttentionGuidedGraphConv(778, **kw), AttentionGuidedGraphConv(n_obj, **kw)
         if kind == "gcn":
-            kw = dict(out_size=size, node_features=cfg.node_features, bounded=bounded)
+            kw = dict(out_size=size, node_features=cfg.node_features, bounded=bounded, message_width=mw)
             return MeshGCN(hand_faces, 778, **kw), MeshGCN(obj_faces, n_obj, **kw)
-        kw = dict(out_size=size, node_features=cfg.node_features, length=cfg.spiral_length, bounded=bounded)
+        kw = dict(out_size=size, node_features=cfg.node_features, length=cfg.spiral_length, bounded=bounded,
+                  message_width=mw)
         return SpiralConv(hand_faces, 778, **kw), SpiralConv(obj_faces, n_obj, **kw)
 
     def encoders(self):
@@ -133,19 +162,26 @@ class CollaborativeNet(nn.Module):
         r_obj0 = self.enc_obj(image)
         if self.exchange == "none" or cfg.iterations <= 0:
             return {"hand": self.hme(r_hand), "obj": self.ome(r_obj0), "phi_hand": None, "phi_obj": None}
+        # Each message is added to the branch's *current* feature (r^{t+1} = r^t + γφ^t), so an
+        # iteration builds on the previous one; message_into: encoder adds every message to the
+        # encoder's r^0 instead (the first implementation's reading, whose iterations past the
+        # second barely moved anything).
+        current = cfg.message_into == "current"
+        r_h, r_o = r_hand, r_obj0
         if self.exchange == "naive":
-            r_h = r_hand
             for _ in range(cfg.iterations):
                 phi_hand, _ = self.gconv_hand(r_h)
-                r_o = r_obj0 + self.gate_hand * phi_hand
+                r_o = (r_o if current else r_obj0) + self.gate_hand * phi_hand
                 phi_obj, _ = self.gconv_obj(r_o)
-                r_h = r_hand + self.gate_obj * phi_obj
+                r_h = (r_h if current else r_hand) + self.gate_obj * phi_obj
             return {"hand": self.hme(r_h), "obj": self.ome(r_o), "phi_hand": phi_hand, "phi_obj": phi_obj}
         hand = self.hme(r_hand)
         h_hand = h_obj = None
         for _ in range(cfg.iterations):
-            phi_hand, h_hand = self.gconv_hand(hand["verts"], h_hand)     # a. over the hand's own vertices
-            obj = self.ome(r_obj0 + self.gate_hand * phi_hand)              # b, c
-            phi_obj, h_obj = self.gconv_obj(obj["verts"], h_obj)           # d
-            hand = self.hme(r_hand + self.gate_obj * phi_obj)               # e
+            phi_hand, h_hand = self.gconv_hand(hand["verts"], h_hand)          # a. over the hand's own vertices
+            r_o = (r_o if current else r_obj0) + self.gate_hand * phi_hand     # b
+            obj = self.ome(r_o)                                                 # c
+            phi_obj, h_obj = self.gconv_obj(obj["verts"], h_obj)               # d
+            r_h = (r_h if current else r_hand) + self.gate_obj * phi_obj       # e
+            hand = self.hme(r_h)
         return {"hand": hand, "obj": obj, "phi_hand": phi_hand, "phi_obj": phi_obj}

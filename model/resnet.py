@@ -61,13 +61,34 @@ class ResNet18(nn.Module):
         return torch.flatten(self.avgpool(x), 1)
 
 
-def load_backbone_weights(net: ResNet18, path, expected_prefix: str | None = IMAGENET_SHA256_PREFIX) -> str:
-    """Load a torchvision-format state dict (strict); returns the file's sha256. A hash that does
-    not start with ``expected_prefix`` is warned about (another file may be intended)."""
+class BackboneWeightsError(ValueError):
+    """A backbone weight file that is not the one asked for, or not readable as one."""
+
+
+def load_backbone_weights(net: ResNet18, path, expected_prefix: str | None = IMAGENET_SHA256_PREFIX,
+                          allow_other: bool = False) -> str:
+    """Load a torchvision-format state dict (strict); returns the file's sha256.
+
+    A file whose hash does not start with ``expected_prefix`` is refused (BackboneWeightsError)
+    unless ``allow_other`` (config ``allow_other_backbone_weights: true``: another ResNet-18 is
+    intended), and then only warned about; a file that is not a plain state dict, or whose
+    tensors do not fit ResNet-18, is refused with the reason."""
     path = Path(path)
     digest = sha256_file(path)
     if expected_prefix and not digest.startswith(expected_prefix):
-        warnings.warn(f"{path}: sha256 {digest[:8]}… is not the ImageNet ResNet-18 ({expected_prefix}…)", stacklevel=2)
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    net.load_state_dict(state, strict=True)
+        msg = f"{path}: sha256 {digest[:8]}… is not the ImageNet ResNet-18 ({expected_prefix}…)"
+        if not allow_other:
+            raise BackboneWeightsError(msg + "; set allow_other_backbone_weights: true to use it anyway")
+        warnings.warn(msg, stacklevel=2)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - a truncated or foreign file raises many kinds
+        raise BackboneWeightsError(f"{path}: not a readable weight file ({type(e).__name__})") from None
+    if not isinstance(state, dict):
+        raise BackboneWeightsError(f"{path}: not a state dict but {type(state).__name__}")
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        lines = str(e).strip().splitlines()
+        raise BackboneWeightsError(f"{path}: does not fit ResNet-18 ({(lines[1] if len(lines) > 1 else lines[0]).strip()})") from None
     return digest

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import difflib
 import json
 import os
@@ -36,7 +37,9 @@ from pathlib import Path
 import torch
 import yaml
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from hodata.errors import UsageError
+
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import ModelConfig
 from .losses import total_loss
 from .network import CollaborativeNet
@@ -44,7 +47,7 @@ from .network import CollaborativeNet
 TOP_KEYS = {"name", "out", "seed", "device", "mano_dir", "train", "weights", "eval", "model", "loader", "stages",
             "init_from", "backbone_weights", "require_backbone_weights", "freeze_batchnorm", "grad_clip",
             "warmup_steps", "amp", "channels_last", "log_every", "eval_every", "eval_batches", "eval_contact",
-            "checkpoint_every", "max_steps"}
+            "checkpoint_every", "max_steps", "allow_other_backbone_weights", "bn_recalibration_batches"}
 STAGE_KEYS = {"epochs", "lr", "freeze_encoders"}
 # LoaderConfig fields a config may set (the rest are decided by the trainer).
 LOADER_KEYS = {"batch_size", "num_workers", "crop_size", "epoch_batches", "shuffle_buffer", "augment", "flip_left",
@@ -71,22 +74,53 @@ def _check_keys(d: dict, allowed: set, where: str) -> None:
             raise ConfigError(f"config {where}{k}: unknown key" + (f" (did you mean {close[0]!r}?)" if close else ""))
 
 
+# The type of every top-level and stage key (dataclass-annotation syntax, see config.check_value).
+TOP_TYPES = {"name": "str", "out": "str", "seed": "int", "device": "str | None", "mano_dir": "str | None",
+             "train": "list", "weights": "list | None", "eval": "list | None", "model": "dict | None",
+             "loader": "dict | None", "stages": "list | None", "init_from": "str | None",
+             "backbone_weights": "str | None", "require_backbone_weights": "bool", "freeze_batchnorm": "bool",
+             "grad_clip": "float | None", "warmup_steps": "int | None", "amp": "str | None", "channels_last": "bool",
+             "log_every": "int", "eval_every": "int", "eval_batches": "int | None", "eval_contact": "bool",
+             "checkpoint_every": "int | None", "max_steps": "int | None", "allow_other_backbone_weights": "bool",
+             "bn_recalibration_batches": "int"}
+STAGE_TYPES = {"epochs": "int", "lr": "float", "freeze_encoders": "bool"}
+REQUIRED = ("out", "train")
+
+
 def check_config(cfg: dict) -> dict:
-    """Refuse unknown keys at every level (a misspelt key would otherwise be ignored)."""
+    """Refuse unknown keys at every level (a misspelt key would otherwise be ignored), missing
+    required keys, values of the wrong type and words outside a field's choices — each with one
+    line naming the key."""
+    from hodata.stream import LoaderConfig
+
+    from .config import check_value
+
     if not isinstance(cfg, dict):
         raise ConfigError("config: not a YAML mapping")
     _check_keys(cfg, TOP_KEYS, "")
-    if not isinstance(cfg.get("loader", {}), dict) or not isinstance(cfg.get("model", {}), dict):
-        raise ConfigError("config loader / model: must be mappings")
-    _check_keys(cfg.get("loader", {}), LOADER_KEYS, "loader.")
-    known_model = {f.name for f in fields(ModelConfig)}
-    _check_keys(cfg.get("model", {}), known_model, "model.")
-    for i, st in enumerate(cfg.get("stages") or []):
-        if not isinstance(st, dict) or "epochs" not in st or "lr" not in st:
-            raise ConfigError(f"config stages[{i}]: needs epochs and lr")
-        _check_keys(st, STAGE_KEYS, f"stages[{i}].")
+    loader_types = {f.name: f.type for f in fields(LoaderConfig)}
+    try:
+        for k, v in cfg.items():
+            check_value(v, TOP_TYPES[k], f"config {k}")
+        for d in cfg.get("train") or []:
+            check_value(d, "str", "config train[]")
+        _check_keys(cfg.get("loader") or {}, LOADER_KEYS, "loader.")
+        for k, v in (cfg.get("loader") or {}).items():
+            check_value(v, loader_types[k], f"config loader.{k}")
+        ModelConfig.from_dict(cfg.get("model"))  # unknown keys, types and choices
+        for i, st in enumerate(cfg.get("stages") or []):
+            if not isinstance(st, dict) or "epochs" not in st or "lr" not in st:
+                raise ConfigError(f"config stages[{i}]: needs epochs and lr")
+            _check_keys(st, STAGE_KEYS, f"stages[{i}].")
+            for k, v in st.items():
+                check_value(v, STAGE_TYPES[k], f"config stages[{i}].{k}")
+    except ValueError as e:
+        raise ConfigError(str(e).replace("model.", "config model.", 1) if str(e).startswith("model.") else str(e)) from None
     if cfg.get("amp") not in AMP_DTYPES:
         raise ConfigError(f"config amp {cfg.get('amp')!r}: expected null, bf16 or fp16")
+    for k in REQUIRED:
+        if k not in cfg:
+            raise ConfigError(f"config {k}: required (the run folder and the training outputs; --set {k}=...)")
     return cfg
 
 
@@ -118,7 +152,11 @@ def mano_model(cfg: dict):
 
 
 def build_model(cfg: dict) -> CollaborativeNet:
-    mcfg = ModelConfig.from_dict({"image_size": cfg.get("loader", {}).get("crop_size", 256), **cfg.get("model", {})})
+    try:
+        mcfg = ModelConfig.from_dict({"image_size": (cfg.get("loader") or {}).get("crop_size", 256),
+                                      **(cfg.get("model") or {})})
+    except ValueError as e:
+        raise ConfigError(f"config {e}") from None
     net = CollaborativeNet(mano_model(cfg), mcfg)
     bw = cfg.get("backbone_weights")
     if bw:
@@ -126,8 +164,13 @@ def build_model(cfg: dict) -> CollaborativeNet:
 
         if not Path(bw).is_file():
             raise ConfigError(f"backbone_weights {bw}: not found (torchvision's ImageNet resnet18-f37072fd.pth)")
-        for enc in net.encoders():
-            load_backbone_weights(enc, bw)
+        from .resnet import BackboneWeightsError
+
+        try:
+            for enc in net.encoders():
+                load_backbone_weights(enc, bw, allow_other=bool(cfg.get("allow_other_backbone_weights")))
+        except BackboneWeightsError as e:
+            raise ConfigError(f"backbone_weights {e}") from None
     elif not cfg.get("init_from"):
         if cfg.get("require_backbone_weights"):
             raise ConfigError("this config trains on real data and needs ImageNet weights: set backbone_weights to "
@@ -161,7 +204,6 @@ def make_loader(cfg: dict, dirs, mode: str, stage: int = 0, start_step: int = 0,
         lc["scale_clip"] = tuple(lc["scale_clip"])
     if "color_jitter" in lc and lc["color_jitter"]:
         lc["color_jitter"] = tuple(lc["color_jitter"])
-    lc.setdefault("flip_left", True)
     lc.setdefault("pin_memory", pin_memory)
     if mode != "train":
         lc.pop("epoch_batches", None)
@@ -189,6 +231,57 @@ def set_train_mode(net, freeze_encoders: bool, freeze_batchnorm: bool) -> None:
         for m in net.modules():
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
+
+
+def recalibrate_batchnorm(net, batches, device, freeze_encoders: bool = False, freeze_batchnorm: bool = False,
+                          autocast_dtype=None) -> int:
+    """Replace the running statistics of every BatchNorm layer that trains by their exact
+    average over ``batches`` (forward passes in training mode, no gradients; "precise BN").
+
+    Why: in eval mode BatchNorm uses running averages with momentum 0.1, i.e. mostly the last
+    ~10 steps' batch statistics, computed while the weights were moving; at the small batches
+    and high learning rates of short runs they lag the final weights far enough to make
+    eval-mode losses 10-100x the training ones. Recalibrating at the end of each stage and
+    before each evaluation makes eval mode score the network that was trained. Layers that are
+    frozen (``freeze_encoders`` / ``freeze_batchnorm``) keep their statistics. Returns the
+    number of batches used."""
+    from hodata.stream import to_device
+
+    layers = [m for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if freeze_batchnorm or not layers:
+        return 0
+    frozen = {id(m) for enc in net.encoders() for m in enc.modules()} if freeze_encoders else set()
+    layers = [m for m in layers if id(m) not in frozen]
+    saved = [m.momentum for m in layers]
+    was_training = net.training
+    set_train_mode(net, freeze_encoders, False)
+    for m in layers:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the batches
+    n = 0
+    try:
+        with torch.no_grad():
+            for b in batches:
+                b = to_device(b, device)
+                with torch.autocast(torch.device(device).type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
+                    net(b["image"])
+                n += 1
+    finally:
+        for m, mom in zip(layers, saved):
+            m.momentum = mom
+        net.train(was_training)
+    return n
+
+
+def _recalibrate(net, cfg: dict, stage: int, step: int, device, frozen: bool, freeze_bn: bool, amp_dtype) -> None:
+    """recalibrate_batchnorm over ``bn_recalibration_batches`` batches (default 20; 0 = off) of a
+    training stream of its own, seeded by the step, so a resumed run recalibrates identically."""
+    n = int(cfg.get("bn_recalibration_batches", 20) or 0)
+    if n <= 0 or not cfg.get("train"):
+        return
+    c = dict(cfg, seed=int(cfg.get("seed", 0)) + 7919 + step)
+    loader = make_loader(c, cfg["train"], "train", stage=stage)
+    recalibrate_batchnorm(net, itertools.islice(loader, n), device, frozen, freeze_bn, amp_dtype)
 
 
 def evaluate(net, loader, device, max_batches: int | None = None, contact: bool = False, autocast_dtype=None) -> dict:
@@ -296,6 +389,7 @@ def train(cfg: dict, progress: bool = True) -> dict:
     warmup = int(cfg.get("warmup_steps", 0) or 0)
     scaler = torch.amp.GradScaler("cuda", enabled=cuda and amp_dtype == torch.float16)
     freeze_bn = bool(cfg.get("freeze_batchnorm"))
+    recalibrated_at = None
     for si in range(state["stage"], len(stages)):
         st = stages[si]
         frozen = bool(st.get("freeze_encoders"))
@@ -354,6 +448,9 @@ def train(cfg: dict, progress: bool = True) -> dict:
                         with open(out / "log.jsonl", "a") as f:
                             f.write(json.dumps(row) + "\n")
                         it.set_postfix(loss=f"{row['loss']:.1f}")
+                        if not progress:  # no bar: a plain line per logged step, so a run is never silent
+                            print(f"{cfg.get('name', 'train')}: step {state['step']} (stage {si}, epoch {epoch}) "
+                                  f"loss {row['loss']:.1f}, {row['samples_per_s']:.1f} samples/s", flush=True)
                 every = int(cfg.get("checkpoint_every", 0) or 0)
                 if rank == 0 and every and state["step"] % every == 0:
                     save_checkpoint(last, net, opt, state, cfg)
@@ -361,9 +458,13 @@ def train(cfg: dict, progress: bool = True) -> dict:
             epoch_complete = processed >= remaining
             if epoch_complete:
                 state["epoch"] = epoch + 1
+            do_eval = epoch_complete and eval_dirs and (epoch + 1) % int(cfg.get("eval_every", 1)) == 0
+            if do_eval:  # before the checkpoint, so a resumed run has the same statistics
+                _recalibrate(net, cfg, si, state["step"], device, frozen, freeze_bn, amp_dtype)
+                recalibrated_at = state["step"]
             if rank == 0:
                 save_checkpoint(last, net, opt, state, cfg)
-            if epoch_complete and eval_dirs and (epoch + 1) % int(cfg.get("eval_every", 1)) == 0:
+            if do_eval:
                 result = evaluate(net, make_loader(cfg, eval_dirs, "eval", pin_memory=cuda), device,
                                   cfg.get("eval_batches"), contact=bool(cfg.get("eval_contact")), autocast_dtype=amp_dtype)
                 result.pop("hand_pck_curve", None)
@@ -378,6 +479,12 @@ def train(cfg: dict, progress: bool = True) -> dict:
             break  # cut by max_steps inside this stage: resume continues here
         state = {"stage": si + 1, "epoch": 0, "step_in_stage": 0, "step": state["step"]}
         ckpt = None
+    if recalibrated_at != state["step"]:
+        # the final network's statistics, from its own weights (skipped when the last evaluation
+        # just did it at this step)
+        last_stage = min(state["stage"], len(stages) - 1)
+        _recalibrate(net, cfg, last_stage, state["step"], device, bool(stages[last_stage].get("freeze_encoders")),
+                     freeze_bn, amp_dtype)
     if rank == 0:
         save_checkpoint(out / "final.pt", net, None, state, cfg)
         save_checkpoint(last, net, opt, state, cfg)  # with the optimiser: a capped run (max_steps) can go on
@@ -409,12 +516,14 @@ def main(argv=None) -> int:
             k, _, v = kv.partition("=")
             cfg[k] = read_yaml_config(f"--set {k}", v)
         res = train(check_config(cfg), progress=not a.no_progress)
-    except ConfigError as e:
+    except (ConfigError, UsageError, CheckpointError) as e:  # the user's to fix: one line, exit 2
         print(f"hodata.model.train: error: {e}", file=sys.stderr)
         return 2
     first, lastrow = (res["log"][0], res["log"][-1]) if res["log"] else ({}, {})
+    from .evaluate import rounded
+
     print(f"{cfg.get('name', 'train')}: {res['state']['step']} steps, loss {first.get('loss', float('nan')):.1f} -> "
-          f"{lastrow.get('loss', float('nan')):.1f}; eval {json.dumps(res['eval'])}; run dir {cfg['out']}")
+          f"{lastrow.get('loss', float('nan')):.1f}; eval {json.dumps(rounded(res['eval']))}; run dir {cfg['out']}")
     return 0
 
 

@@ -190,3 +190,58 @@ def test_hostile_pickle_in_a_subprocess_stays_within_memory(tmp_path):
     """)
     p = _limited([sys.executable, "-c", code], seconds=30, mem_bytes=1 << 30)
     assert p.returncode == 0 and "refused:" in p.stdout and "m.pkl" in p.stdout, p.stderr
+
+
+# --- images that declare a huge size -------------------------------------------------------------
+def _declared(jpg: bytes, width: int, height: int) -> bytes:
+    """The same JPEG with its frame header (SOF) saying width x height."""
+    import struct
+
+    i = 2
+    while True:
+        marker, length = jpg[i + 1], struct.unpack(">H", jpg[i + 2:i + 4])[0]
+        if marker in (0xC0, 0xC1, 0xC2):
+            return jpg[:i + 5] + struct.pack(">HH", height, width) + jpg[i + 9:]
+        i += 2 + length
+
+
+def test_an_image_declaring_60000_squared_is_refused_from_its_header():
+    import cv2
+
+    from hodata import images
+    from hodata.errors import SampleError
+
+    ok, buf = cv2.imencode(".jpg", np.full((64, 64, 3), 128, np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    huge = _declared(buf.tobytes(), 60000, 60000)
+    assert images.image_size(huge) == (60000, 60000)
+    for call in (lambda: images.decode(huge), lambda: images.probe(huge)):
+        with pytest.raises(SampleError, match="pixel budget"):
+            call()
+    assert images.decode_region(huge, (0, 0, 32, 32), (60000, 60000)) is None  # falls to decode(), which refuses
+    assert images.decode(buf.tobytes()).shape == (64, 64, 3)  # the honest file still decodes
+
+
+def test_decoding_a_huge_declared_image_is_refused_within_bounds(tmp_path):
+    """Full and reduced decodes (the loader's and verify's paths) of a JPEG declaring 60000 x 60000
+    refuse it within seconds and without gigabytes."""
+    code = textwrap.dedent("""
+        import cv2, numpy as np, struct
+        from hodata import images
+        from hodata.errors import SampleError
+        ok, buf = cv2.imencode(".jpg", np.full((64, 64, 3), 9, np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+        jpg = buf.tobytes()
+        i = 2
+        while True:
+            m, n = jpg[i + 1], struct.unpack(">H", jpg[i + 2:i + 4])[0]
+            if m in (0xC0, 0xC1, 0xC2):
+                jpg = jpg[:i + 5] + struct.pack(">HH", 60000, 60000) + jpg[i + 9:]
+                break
+            i += 2 + n
+        for f in (lambda: images.decode(jpg), lambda: images.decode(jpg, cv2.IMREAD_REDUCED_GRAYSCALE_8)):
+            try:
+                f()
+            except SampleError as e:
+                print("refused:", e)
+    """)
+    p = _limited([sys.executable, "-c", code], seconds=20, mem_bytes=1 << 30)
+    assert p.returncode == 0 and p.stdout.count("refused:") == 2, (p.stdout, p.stderr)

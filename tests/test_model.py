@@ -30,8 +30,18 @@ def test_resnet18_has_torchvisions_names_and_sizes(tmp_path):
     other = ResNet18()
     path = tmp_path / "resnet18-xxxx.pth"
     torch.save(other.state_dict(), path)
-    with pytest.warns(UserWarning, match="not the ImageNet"):
+    with pytest.raises(ValueError, match="not the ImageNet"):  # another file is refused ...
         load_backbone_weights(net, path)
+    with pytest.warns(UserWarning, match="not the ImageNet"):  # ... unless explicitly allowed
+        load_backbone_weights(net, path, allow_other=True)
+    broken = tmp_path / "resnet18-broken.pth"
+    broken.write_bytes(path.read_bytes()[:5000])
+    with pytest.raises(ValueError, match="not a readable weight file"):
+        load_backbone_weights(net, broken, allow_other=True)
+    small = tmp_path / "resnet18-small.pth"
+    torch.save({k: v for k, v in other.state_dict().items() if not k.startswith("layer4")}, small)
+    with pytest.raises(ValueError, match="does not fit ResNet-18"):
+        load_backbone_weights(net, small, allow_other=True)
     assert torch.equal(net.state_dict()["layer3.1.conv2.weight"], other.state_dict()["layer3.1.conv2.weight"])
     x = torch.randn(1, 3, 256, 256)
     assert net.eval()(x).shape == (1, 512)

@@ -277,3 +277,142 @@ def test_real_data_config_needs_imagenet_weights(tmp_path):
     cfg.write_text(f"name: t\nout: {tmp_path / 'o'}\nmano_dir: synthetic\ntrain: []\nrequire_backbone_weights: true\n")
     p = subprocess.run([sys.executable, "-m", "hodata.model.train", "--config", cfg], capture_output=True, text=True)
     assert p.returncode == 2 and "resnet18-f37072fd" in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+@pytest.mark.parametrize("text, words", [
+    ("loader: {batch_size: '4'}\n", "loader.batch_size"), ("stages: [{epochs: 1, lr: fast}]\n", "lr"),
+    ("train: /data/obman-train\n", "config train"), ("model: {exchange: agcnn}\n", "did you mean 'agcn'"),
+    ("model: {iterations: 2.5}\n", "model.iterations"), ("max_steps: ten\n", "max_steps"),
+    ("loader: {flip_left: 1}\n", "flip_left")])
+def test_training_config_values_of_the_wrong_type_or_word_are_one_line(tmp_path, text, words):
+    cfg = tmp_path / "c.yaml"
+    base = {"name": "t", "out": str(tmp_path / "o"), "mano_dir": "synthetic", "train": "[]"}
+    key = text.split(":")[0]
+    cfg.write_text("".join(f"{k}: {v}\n" for k, v in base.items() if k != key) + text)
+    p = subprocess.run([sys.executable, "-m", "hodata.model.train", "--config", cfg], capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert words in lines[-1] and lines[-1].startswith("hodata.model.train: error:"), p.stderr
+
+
+def test_training_config_without_out_or_train_is_one_line(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    for text, key in (("name: t\ntrain: []\n", "out"), (f"name: t\nout: {tmp_path / 'o'}\n", "train")):
+        cfg.write_text(text)
+        p = subprocess.run([sys.executable, "-m", "hodata.model.train", "--config", cfg], capture_output=True, text=True)
+        assert p.returncode == 2 and "Traceback" not in p.stderr and f"config {key}: required" in p.stderr, p.stderr
+
+
+def test_evaluate_usage_errors_are_one_line(minus_val, tmp_path):
+    """A checkpoint whose weights do not fit its model, or an unknown model key, is exit 2 with one
+    line; so is a missing MANO folder."""
+    from hodata.model.train import train
+
+    run = tmp_path / "run"
+    cfg = {"name": "e", "out": str(run), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
+           "model": {"node_features": 4, "object_classes": 20}, "max_steps": 1,
+           "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 32, "shuffle_buffer": 4},
+           "stages": [{"epochs": 1, "lr": 1e-4}]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(cfg, progress=False)
+    ck = torch.load(run / "final.pt", weights_only=True)
+    bad_shape = dict(ck, model={**ck["model"], "hme.pose.weight": torch.zeros(3, 3)})
+    bad_key = dict(ck, model_config={**ck["model_config"], "no_such_option": 1})
+    no_mano = dict(ck, config={**ck["config"], "mano_dir": str(tmp_path / "nowhere")})
+    for name, content, words in (("shape.pt", bad_shape, "do not fit"), ("key.pt", bad_key, "no_such_option"),
+                                 ("mano.pt", no_mano, "MANO_RIGHT.pkl")):
+        torch.save(content, tmp_path / name)
+        p = subprocess.run([sys.executable, "-m", "hodata.model.evaluate", "--checkpoint", tmp_path / name,
+                            "--data", minus_val, "--out", tmp_path / "o", "--workers", "0"], capture_output=True, text=True)
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert words in p.stderr.strip().splitlines()[-1], p.stderr
+
+
+def test_torchrun_evaluation_scores_every_sample_once_and_writes_once(minus_val, tmp_path):
+    """``torchrun --nproc_per_node 2 -m hodata.model.evaluate`` (2 gloo processes) against one
+    process: the same samples, once each, in the same files, with the same scores."""
+    from hodata.model.train import train
+
+    run = tmp_path / "run"
+    cfg = {"name": "e", "out": str(run), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
+           "model": {"node_features": 4, "object_classes": 20}, "max_steps": 2,
+           "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 32, "shuffle_buffer": 4},
+           "stages": [{"epochs": 1, "lr": 1e-4}]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(cfg, progress=False)
+    args = ["-m", "hodata.model.evaluate", "--checkpoint", str(run / "final.pt"), "--data", str(minus_val),
+            "--workers", "0", "--batch-size", "3", "--device", "cpu"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    one = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "one")], capture_output=True, text=True, env=env)
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          str(_free_port()), *args, "--out", str(tmp_path / "two")], capture_output=True, text=True, env=env)
+    assert two.returncode == 0, two.stderr
+    import pyarrow.parquet as pq
+
+    index = pq.read_table(minus_val / "index.parquet", columns=["key"]).column("key").to_pylist()
+    assert len(index) % 2 == 1 or len(index) % 3  # the blocks do not divide evenly: the edge case
+    s1, s2 = (json.loads((tmp_path / d / "scores.json").read_text()) for d in ("one", "two"))
+    p1, p2 = (np.load(tmp_path / d / "predictions.npz") for d in ("one", "two"))
+    assert list(p2["keys"]) == list(p1["keys"]) == index
+    assert s1["samples"] == s2["samples"] == len(index)
+    assert s2["hand_error_mm"] == pytest.approx(s1["hand_error_mm"], rel=1e-5)
+    assert s2["object_chamfer_mm2"] == pytest.approx(s1["object_chamfer_mm2"], rel=1e-5)
+    assert two.stdout.count('"hand_error_mm"') == 1  # one summary line, from rank 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_iterations_keep_moving_past_the_second(mano_right, fixed_batch):
+    """With messages added to the current features (r^{t+1} = r^t + γφ^t), every iteration moves
+    the meshes and the history; the first implementation (messages into the encoder's r^0) hit a
+    fixed point after two iterations (‖h³ − h²‖∞ = 8e-7 against ‖h² − h¹‖∞ = 0.05) and P = 3, 4, 5
+    gave P = 2's output to the last digit."""
+    torch.manual_seed(0)
+    net = CollaborativeNet(mano_right, ModelConfig(object_classes=20, iterations=5, exchange_gate_init=0.5)).eval()
+    histories, objs = [], []
+    inner_hand, inner_obj = net.gconv_hand.forward, net.ome.forward
+    net.gconv_hand.forward = lambda v, h: (lambda r: (histories.append(r[1].detach()), r)[1])(inner_hand(v, h))
+    net.ome.forward = lambda r: (lambda o: (objs.append(o["verts"].detach()), o)[1])(inner_obj(r))
+    with torch.no_grad():
+        net(fixed_batch["image"])
+    steps = [float((b - a).abs().max()) for a, b in zip(histories, histories[1:])]
+    moves = [float((b - a).abs().max()) for a, b in zip(objs, objs[1:])]
+    assert len(steps) == 4 and min(steps) > 1e-3, steps            # the history is no fixed point
+    assert min(moves) > 1e-5, moves                                  # each iteration moves the object
+    outs = {}
+    for P in (1, 2, 3):
+        torch.manual_seed(0)
+        n = CollaborativeNet(mano_right, ModelConfig(object_classes=20, iterations=P, exchange_gate_init=0.5)).eval()
+        with torch.no_grad():
+            outs[P] = n(fixed_batch["image"])["obj"]["verts"]
+    assert float((outs[1] - outs[2]).abs().max()) > 1e-5 and float((outs[2] - outs[3]).abs().max()) > 1e-5
+
+
+def test_fast_attention_equals_the_dense_neighbourhood():
+    """The suffix-sum aggregation of the "sigmoid" neighbourhood against the N x N masked softmax,
+    values and gradients, in float64, at several thresholds and logit scales."""
+    import math
+
+    from hodata.model.agcn import AttentionGuidedGraphConv, threshold_softmax_aggregate
+
+    torch.manual_seed(0)
+    for thr in (0.5, 0.7, 0.95):
+        for scale in (0.05, 1.0, 20.0):
+            g = AttentionGuidedGraphConv(200, node_features=8, threshold=thr).double()
+            v = (torch.randn(3, 200, 3, dtype=torch.float64) * scale).requires_grad_(True)
+            x = g.W(v).view(3, 200, g.heads, g.F).permute(0, 2, 1, 3)
+            dense = g.attention(v) @ x
+            src, dst, _ = g.logits(v)
+            fast = threshold_softmax_aggregate(src, dst, x, math.log(thr / (1 - thr)))
+            assert float((dense - fast).abs().max()) <= 1e-12 * max(1.0, float(dense.abs().max()))
+            gd = torch.autograd.grad((dense ** 2).sum(), [v, g.a_src], retain_graph=True)
+            gf = torch.autograd.grad((fast ** 2).sum(), [v, g.a_src])
+            for a, b in zip(gd, gf):
+                assert float((a - b).abs().max()) <= 1e-9 * max(1.0, float(a.abs().max()))

@@ -1,0 +1,21 @@
+# The learnability recipe: a small CPU configuration of the shipped model, trained by
+# benchmarks/bench_learn.py on generated ObMan (1,200 samples) to show that the model learns
+# from pixels. A hodata.model.train config; bench_learn.py sets out, train, eval and seed.
+# What differs from the paper's configuration, and why:
+# * 64 px crops and batch 16: a 2-core CPU does ~1 step/s (no exchange) to ~0.6 step/s (P = 2);
+# * global_rotation: 6d: a continuous rotation for the hand's global orientation (axis-angle
+#   wraps at pi; from random encoders it learns markedly slower in a few hundred steps);
+# * augment: false: 400 steps are too few for augmentation to pay off;
+# * random encoders (no ImageNet weights on a machine without network).
+name: learnability
+out: runs/learnability
+seed: 0
+mano_dir: synthetic        # the synthetic MANO-shaped asset the generated ObMan hands are made of
+train: []
+eval: []
+model: {object_classes: 3, global_rotation: 6d}  # the training split has 3 categories
+loader: {batch_size: 16, num_workers: 1, crop_size: 64, shuffle_buffer: 400, augment: false}
+stages:
+  - {epochs: 1000, lr: 1.0e-4, freeze_encoders: false}
+max_steps: 400
+log_every: 20
