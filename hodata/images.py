@@ -59,6 +59,38 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
     raise SampleError("JPEG without a size header (truncated?)")
 
 
+def jpeg_end(data: bytes) -> int | None:
+    """The offset just past the main image's end-of-image marker, or None: the marker segments
+    are walked by their lengths up to the first start-of-scan (so APP segments, whose EXIF
+    thumbnail holds an EOI of its own, are skipped), then the first 0xFFD9 after it is the end
+    (inside entropy-coded data a 0xFF is always followed by 0x00 or a restart marker)."""
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        if marker == 0xDA:  # start of scan
+            end = data.find(b"\xff\xd9", i + 2 + length)
+            return None if end < 0 else end + 2
+        i += 2 + length
+    return None
+
+
+def trailing_bytes(data: bytes) -> int:
+    """How many bytes follow a JPEG's end-of-image marker (0 for PNG and for padding-free files)."""
+    if not is_jpeg(data):
+        return 0
+    end = jpeg_end(data)
+    return 0 if end is None else len(data) - end
+
+
 def image_size(data: bytes) -> tuple[int, int]:
     """(width, height) read from the JPEG/PNG header, without decoding."""
     fmt = image_format(data)
@@ -88,8 +120,10 @@ def check_complete(data: bytes) -> None:
     """Raise SampleError if the file is visibly truncated (no EOI / IEND at the end)."""
     fmt = image_format(data)
     if fmt == "jpg":
-        # Some encoders pad after EOI; look in the last few bytes.
-        if b"\xff\xd9" not in data[-64:]:
+        # Some encoders pad after EOI (look in the last few bytes first); phones append whole
+        # payloads after it ("motion photos"): then the main image's EOI is searched for after
+        # its first scan, so an embedded EXIF thumbnail's EOI does not count.
+        if b"\xff\xd9" not in data[-64:] and jpeg_end(data) is None:
             raise SampleError("JPEG is truncated (no end-of-image marker)")
     else:
         tail = data[-12:]

@@ -63,6 +63,44 @@ def stats_name(name: str, i: int) -> str:
     return f"{check_name(name)}-{i:06d}_stats.json"
 
 
+_SHARD_KEYS = {"name": str, "sha256": str, "bytes": int, "samples": int}
+
+
+def manifest_problems(m) -> list[str]:
+    """What is structurally wrong with a manifest (required keys and types, shard entries, shard
+    names that are plain files of the output, counts that add up); [] when nothing. One check
+    for ``hodata verify`` and ``Output.open`` (the loader), so neither opens ``../../x.tar`` or
+    ``/dev/zero`` because a manifest names it."""
+    if not isinstance(m, dict):
+        return [f"manifest is a {type(m).__name__}, not a mapping"]
+    out = []
+    for k, t in (("schema_version", int), ("dataset", str), ("shards", list), ("counts", dict), ("num_shards", int),
+                 ("extras", list)):
+        if not isinstance(m.get(k), t) or isinstance(m.get(k), bool):
+            out.append(f"manifest {k}: missing or not a {t.__name__}")
+    if out:
+        return out
+    for i, sh in enumerate(m["shards"]):
+        if not isinstance(sh, dict) or any(not isinstance(sh.get(k), t) for k, t in _SHARD_KEYS.items()):
+            out.append(f"manifest shards[{i}]: needs {', '.join(_SHARD_KEYS)}")
+        elif isinstance(sh["samples"], bool) or sh["samples"] < 0 or not sh["name"].endswith(".tar") \
+                or not PLAIN_NAME.fullmatch(sh["name"]):
+            out.append(f"manifest shards[{i}]: name {sh['name']!r} is not a file of this folder")
+    if not isinstance(m["counts"].get("written"), int):
+        out.append("manifest counts.written: missing")
+    if out:
+        return out
+    if m["num_shards"] != len(m["shards"]):
+        out.append(f"manifest num_shards {m['num_shards']} != {len(m['shards'])} shards listed")
+    total = sum(s["samples"] for s in m["shards"])
+    if total != m["counts"]["written"]:
+        out.append(f"manifest: shards hold {total} samples, counts.written says {m['counts']['written']}")
+    names = [s["name"] for s in m["shards"]]
+    if len(set(names)) != len(names):
+        out.append("manifest: a shard is listed twice")
+    return out
+
+
 def read_manifest(d) -> dict:
     """The manifest of output ``d`` (a folder or a URL) as a dict; UsageError naming the problem
     otherwise."""
@@ -126,6 +164,9 @@ class Output:
         if require_shards:
             if m.get("dry_run"):
                 raise UsageError(f"{d}: a --dry-run plan has no shards")
+            problems = manifest_problems(m)
+            if problems:
+                raise UsageError(f"{d}: {problems[0]} (hodata verify {d} lists every problem)")
             if not any(s.get("samples", 0) > 0 for s in m.get("shards", [])):
                 raise UsageError(f"{d}: no samples")
         if remote.is_url(d) and cache is None:

@@ -30,7 +30,7 @@ from hodata import images, objects as objects_mod, schema
 from hodata.errors import SampleError, UsageError
 from hodata.files import sha256_file
 from hodata.tario import iter_tar_samples
-from hodata.output import INDEX, MANIFEST, OBJECTS, OBJECTS_INFO, PLAN_DIR, PLAN_TABLE, REJECTS, SHARDINDEX
+from hodata.output import INDEX, MANIFEST, manifest_problems, OBJECTS, OBJECTS_INFO, PLAN_DIR, PLAN_TABLE, REJECTS, SHARDINDEX
 
 
 @dataclass
@@ -48,39 +48,6 @@ class Report:
         if self.ok:
             return [f"OK {self.out}: {self.shards} shards, {self.samples} samples verified"]
         return [f"FAILED {self.out}: {len(self.problems)} problem(s)"] + [f"  {p}" for p in self.problems]
-
-
-_SHARD_KEYS = {"name": str, "sha256": str, "bytes": int, "samples": int}
-
-
-def _manifest_problems(m) -> list[str]:
-    if not isinstance(m, dict):
-        return [f"manifest is a {type(m).__name__}, not a mapping"]
-    out = []
-    for k, t in (("schema_version", int), ("dataset", str), ("shards", list), ("counts", dict), ("num_shards", int),
-                 ("extras", list)):
-        if not isinstance(m.get(k), t) or isinstance(m.get(k), bool):
-            out.append(f"manifest {k}: missing or not a {t.__name__}")
-    if out:
-        return out
-    for i, sh in enumerate(m["shards"]):
-        if not isinstance(sh, dict) or any(not isinstance(sh.get(k), t) for k, t in _SHARD_KEYS.items()):
-            out.append(f"manifest shards[{i}]: needs {', '.join(_SHARD_KEYS)}")
-        elif "/" in sh["name"] or sh["name"].startswith("."):
-            out.append(f"manifest shards[{i}]: name {sh['name']!r} is not a file of this folder")
-    if not isinstance(m["counts"].get("written"), int):
-        out.append("manifest counts.written: missing")
-    if out:
-        return out
-    if m["num_shards"] != len(m["shards"]):
-        out.append(f"manifest num_shards {m['num_shards']} != {len(m['shards'])} shards listed")
-    total = sum(s["samples"] for s in m["shards"])
-    if total != m["counts"]["written"]:
-        out.append(f"manifest: shards hold {total} samples, counts.written says {m['counts']['written']}")
-    names = [s["name"] for s in m["shards"]]
-    if len(set(names)) != len(names):
-        out.append("manifest: a shard is listed twice")
-    return out
 
 
 def check_shard(out: Path, sh: dict, expected_keys: list[str], extras: tuple, decode_images: bool,
@@ -289,7 +256,7 @@ def _verify(out: Path, decode_images: bool, workers: int, progress: bool, url: s
     if isinstance(manifest, dict) and manifest.get("dry_run"):
         rep.problems.append(f"{mpath}: a --dry-run plan, no shards to verify")
         return rep
-    structural = _manifest_problems(manifest)
+    structural = manifest_problems(manifest)
     if structural:
         rep.problems += structural
         return rep

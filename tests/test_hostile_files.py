@@ -245,3 +245,50 @@ def test_decoding_a_huge_declared_image_is_refused_within_bounds(tmp_path):
     """)
     p = _limited([sys.executable, "-c", code], seconds=20, mem_bytes=1 << 30)
     assert p.returncode == 0 and p.stdout.count("refused:") == 2, (p.stdout, p.stderr)
+
+
+# --- manifests that point outside the output -----------------------------------------------------
+@pytest.mark.parametrize("edit, words", [
+    (lambda m: m["shards"].__setitem__(0, 1), "shards[0]"),
+    (lambda m: m["shards"][0].__setitem__("samples", "40"), "shards[0]"),
+    (lambda m: m["shards"][0].__setitem__("name", "../../other/x.tar"), "not a file of this folder"),
+    (lambda m: m["shards"][0].__setitem__("name", "/dev/zero"), "not a file of this folder")])
+def test_the_loader_refuses_a_manifest_that_verify_refuses(minus_val, tmp_path, edit, words):
+    import json
+    import shutil
+
+    from hodata.errors import UsageError
+    from hodata.stream import LoaderConfig, make_loader
+
+    out = tmp_path / "out"
+    shutil.copytree(minus_val, out)
+    m = json.loads((out / "manifest.json").read_text())
+    edit(m)
+    (out / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(UsageError, match=words.replace("[", r"\[").replace("]", r"\]")):
+        make_loader(LoaderConfig(dirs=[out], mode="eval", batch_size=2, num_workers=0, crop_size=32))
+    p = run_hodata("verify", out, "--no-decode")
+    assert p.returncode == 1 and words in p.stdout, p.stdout
+
+
+def test_a_jpeg_with_a_payload_after_its_end_is_accepted_and_a_truncated_one_is_not():
+    import cv2
+
+    from hodata import images
+    from hodata.errors import SampleError
+
+    img = (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    motion = jpg + b"MotionPhoto_Data" + bytes(range(256)) * 40  # a phone's appended video, 10 kB
+    assert images.probe(motion) == ("jpg", 64, 48)
+    assert images.trailing_bytes(motion) == len(motion) - len(jpg) and images.trailing_bytes(jpg) == 0
+    np.testing.assert_array_equal(images.decode(motion), images.decode(jpg))
+    with pytest.raises(SampleError, match="truncated"):
+        images.probe(jpg[: len(jpg) - 100])
+    # an EXIF-like APP1 segment holding a complete thumbnail (with its own EOI) does not make a
+    # truncated main image look complete
+    app1 = b"\xff\xe1" + (len(jpg) + 2).to_bytes(2, "big") + jpg
+    with_thumb = jpg[:2] + app1 + jpg[2:]
+    assert images.probe(with_thumb)[0] == "jpg"
+    with pytest.raises(SampleError, match="truncated"):
+        images.probe(with_thumb[: len(with_thumb) - 100])

@@ -141,6 +141,9 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
                             "shards complete — index and manifest are written when all shards are"}
         if url:
             remote_out.fetch_stats(out, url, opts.name, n_shards)
+        # Again before finalising: the workers of a run killed just before this one started may
+        # have written temp shards after the first sweep (their processes were still dying).
+        remove_stale_temp_files(out)
         finalise.finalise(out, source, preset, opts, plan, n_shards, dry_run=False)
         if url:
             remote_out.upload_final(out, url)
