@@ -27,7 +27,7 @@ class ConstantPredictor(torch.nn.Module):
                 "obj": {"verts": self.obj.expand(B, -1, -1)}, "phi_hand": None, "phi_obj": None}
 
 
-def mean_predictor(net, batches) -> ConstantPredictor:
+def mean_predictor(net, batches, candidates: int = 200) -> ConstantPredictor:
     """From evaluation batches of the *training* data: the mean root-relative joints (the best
     constant under the joints' L2 loss) and vertices, and the training object point set with the
     smallest mean squared Chamfer to all the others (the best constant shape among them)."""
@@ -40,6 +40,6 @@ def mean_predictor(net, batches) -> ConstantPredictor:
         objs.append((b["obj_points"] - b["root3d"][:, None]).numpy())
     joints, verts, objs = (np.concatenate(x) for x in (joints, verts, objs))
     verts = np.where(np.isfinite(verts), verts, 0.0)
-    pick = objs[:: max(1, len(objs) // 200)]  # the medoid among at most ~200 candidates
+    pick = objs[:: max(1, len(objs) // candidates)]  # the medoid among about ``candidates`` of them
     cost = [np.mean([metrics.chamfer(a, b)["squared_mm2"] for b in pick]) for a in pick]
     return ConstantPredictor(net, joints.mean(0), verts.mean(0), pick[int(np.argmin(cost))])

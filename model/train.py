@@ -107,7 +107,8 @@ def check_config(cfg: dict) -> dict:
         _check_keys(cfg.get("loader") or {}, LOADER_KEYS, "loader.")
         for k, v in (cfg.get("loader") or {}).items():
             check_value(v, loader_types[k], f"config loader.{k}")
-        ModelConfig.from_dict(cfg.get("model"))  # unknown keys, types and choices
+        _check_keys(cfg.get("model") or {}, {f.name for f in fields(ModelConfig)}, "model.")
+        ModelConfig.from_dict(cfg.get("model"))  # types and choices
         for i, st in enumerate(cfg.get("stages") or []):
             if not isinstance(st, dict) or "epochs" not in st or "lr" not in st:
                 raise ConfigError(f"config stages[{i}]: needs epochs and lr")

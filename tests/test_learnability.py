@@ -71,7 +71,7 @@ def test_a_short_training_beats_the_mean_predictor_on_held_out_data(obman_sets, 
         net = build_model(dict(cfg, init_from="x"))
     net.load_state_dict(load_checkpoint(tmp_path / "run" / "final.pt")["model"])
     net.eval()
-    mean = mean_predictor(net, make_loader(cfg, [obman_sets["train"]], "eval"))
+    mean = mean_predictor(net, make_loader(cfg, [obman_sets["train"]], "eval"), candidates=60)
     got = score(predict(net, make_loader(cfg, [obman_sets["heldout"]], "eval")))
     base = score(predict(mean, make_loader(cfg, [obman_sets["heldout"]], "eval")))
     assert got["samples"] == base["samples"] == 64

@@ -68,7 +68,7 @@ def test_left_hands_are_mirrored_consistently():
     s = _gradient_sample(rng)
     s.side = "left"
     cfg = LoaderConfig(dirs=[], color_jitter=(), flip_left=True)
-    plain = process(s, None, LoaderConfig(dirs=[], color_jitter=()), None, np.random.default_rng(1))
+    plain = process(s, None, LoaderConfig(dirs=[], color_jitter=(), flip_left=False), None, np.random.default_rng(1))
     out = process(s, None, cfg, None, np.random.default_rng(1))
     assert out["side"] == "right" and out["flipped"] == 1.0 and plain["flipped"] == 0.0
     np.testing.assert_allclose(out["joints3d"], plain["joints3d"] * [-1, 1, 1], atol=1e-7)
