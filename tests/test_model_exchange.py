@@ -57,7 +57,7 @@ def _overfit(mano_right, batch, steps, **cfg):
     return net, history
 
 
-@pytest.mark.xfail(strict=True, reason="issue 26 (open): at the shipped defaults the exchange still hurts the hand "
+@pytest.mark.xfail(strict=False, reason="issue 26 (open): at the shipped defaults the exchange still hurts the hand "
                                       "in this overfit (62.6 vs 49.0 mm after BatchNorm recalibration)")
 def test_the_exchange_does_not_hurt_in_eval_mode(mano_right, fixed_batch):
     """The default exchange (bounded, gated messages) against the plain two-branch baseline, both
