@@ -42,6 +42,7 @@ def run_demo(out: Path, workers: int = 2) -> int:
         print(f"[demo] training {run}: {len(rows)} steps, mean loss of the first {k} steps {first:.0f} -> "
               f"last {k} steps {last:.0f} ({out}/runs/{run}/loss.png)")
     scores = json.loads((out / "eval" / "scores.json").read_text())
-    print(f"[demo] evaluation on minus-val: {json.dumps({k: v for k, v in scores.items() if k != 'hand_pck_curve'})}")
+    shown = {k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in scores.items() if k != "hand_pck_curve"}
+    print(f"[demo] evaluation on minus-val: {json.dumps(shown)}")  # rounded for people; scores.json keeps all digits
     print(f"[demo] done: report {out}/report/report.html, picture {out}/inspect.png, runs in {out}/runs")
     return 0
