@@ -36,9 +36,11 @@ def image_format(data: bytes) -> str:
     raise SampleError("image is neither JPEG nor PNG")
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int]:
-    i = 2
-    n = len(data)
+def _jpeg_segments(data: bytes):
+    """(marker, offset, length) of each marker segment before the entropy-coded data, walked by
+    their lengths; stops at the first start of scan (0xDA, yielded) or the end of the bytes.
+    SampleError when the walk meets a byte that is not a marker."""
+    i, n = 2, len(data)
     while i + 4 <= n:
         if data[i] != 0xFF:
             raise SampleError("corrupt JPEG header")
@@ -50,12 +52,19 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
             i += 2
             continue
         (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        yield marker, i, length
+        if marker == 0xDA:
+            return
+        i += 2 + length
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    for marker, i, _ in _jpeg_segments(data):
         if marker in _SOF_MARKERS:
-            if i + 9 > n:
+            if i + 9 > len(data):
                 break
             h, w = struct.unpack(">HH", data[i + 5 : i + 9])
             return int(w), int(h)
-        i += 2 + length
     raise SampleError("JPEG without a size header (truncated?)")
 
 
@@ -64,22 +73,13 @@ def jpeg_end(data: bytes) -> int | None:
     are walked by their lengths up to the first start-of-scan (so APP segments, whose EXIF
     thumbnail holds an EOI of its own, are skipped), then the first 0xFFD9 after it is the end
     (inside entropy-coded data a 0xFF is always followed by 0x00 or a restart marker)."""
-    i, n = 2, len(data)
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
-        if marker == 0xDA:  # start of scan
-            end = data.find(b"\xff\xd9", i + 2 + length)
-            return None if end < 0 else end + 2
-        i += 2 + length
+    try:
+        for marker, i, length in _jpeg_segments(data):
+            if marker == 0xDA:
+                end = data.find(b"\xff\xd9", i + 2 + length)
+                return None if end < 0 else end + 2
+    except SampleError:
+        return None
     return None
 
 

@@ -314,19 +314,24 @@ def test_training_config_without_out_or_train_is_one_line(tmp_path, capsys):
         assert f"config {key}: required" in err and len(err.strip().splitlines()) == 1, err
 
 
-def test_evaluate_usage_errors_are_one_line(minus_val, tmp_path):
-    """A checkpoint whose weights do not fit its model, or an unknown model key, is exit 2 with one
-    line; so is a missing MANO folder."""
+def _tiny_run(data, run, steps: int):
+    """A run folder with a final.pt of a small model trained ``steps`` steps on ``data``."""
     from hodata.model.train import train
 
-    run = tmp_path / "run"
-    cfg = {"name": "e", "out": str(run), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
-           "model": {"node_features": 4, "object_classes": 20}, "max_steps": 1,
+    cfg = {"name": "e", "out": str(run), "seed": 0, "mano_dir": "synthetic", "train": [str(data)],
+           "model": {"node_features": 4, "object_classes": 20}, "max_steps": steps,
            "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 32, "shuffle_buffer": 4},
            "stages": [{"epochs": 1, "lr": 1e-4}]}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         train(cfg, progress=False)
+    return run
+
+
+def test_evaluate_usage_errors_are_one_line(minus_val, tmp_path):
+    """A checkpoint whose weights do not fit its model, or an unknown model key, is exit 2 with one
+    line; so is a missing MANO folder."""
+    run = _tiny_run(minus_val, tmp_path / "run", steps=1)
     ck = torch.load(run / "final.pt", weights_only=True)
     bad_shape = dict(ck, model={**ck["model"], "hme.pose.weight": torch.zeros(3, 3)})
     bad_key = dict(ck, model_config={**ck["model_config"], "no_such_option": 1})
@@ -343,16 +348,7 @@ def test_evaluate_usage_errors_are_one_line(minus_val, tmp_path):
 def test_torchrun_evaluation_scores_every_sample_once_and_writes_once(minus_val, tmp_path):
     """``torchrun --nproc_per_node 2 -m hodata.model.evaluate`` (2 gloo processes) against one
     process: the same samples, once each, in the same files, with the same scores."""
-    from hodata.model.train import train
-
-    run = tmp_path / "run"
-    cfg = {"name": "e", "out": str(run), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
-           "model": {"node_features": 4, "object_classes": 20}, "max_steps": 2,
-           "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 32, "shuffle_buffer": 4},
-           "stages": [{"epochs": 1, "lr": 1e-4}]}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        train(cfg, progress=False)
+    run = _tiny_run(minus_val, tmp_path / "run", steps=2)
     args = ["-m", "hodata.model.evaluate", "--checkpoint", str(run / "final.pt"), "--data", str(minus_val),
             "--workers", "0", "--batch-size", "3", "--device", "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
