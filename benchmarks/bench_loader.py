@@ -11,7 +11,9 @@ F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
     crop (2.2 x the joint box) and resize to 256x256;
 (b) hodata's streaming loader over the shards (train mode, augmentation off so the work per
     sample is the same crop + resize), with its region decoding of the JPEG and, as a second
-    row, with whole-image decoding (region_decode=False);
+    row, with whole-image decoding (region_decode=False), and as a third, with the replacement
+    sampling that was the default before exact epochs (the "before" of the epoch plan);
+    each with the mean anonymous memory of its workers;
 (c) the decode limit: decoding the same JPEG bytes in full in a tight loop, one process, with
     OpenCV (the decoder of the webdataset peer) and with simplejpeg (hodata's full-size
     decoder: the same pixels, faster);
@@ -139,12 +141,14 @@ def main() -> int:
                                                  shuffle=True, num_workers=W, drop_last=True,
                                                  generator=torch.Generator().manual_seed(0)), B)
 
-    def run_b(cold, W, region=True):
+    def run_b(cold, W, region=True, sampling="epoch"):
         if cold:
             evict(shard_files)
         cfg = LoaderConfig(dirs=outs, batch_size=B, num_workers=W, augment=False, epoch_batches=n_batches,
-                           shuffle_buffer=500, crop_size=a.crop, region_decode=region)
-        return timed(make_loader(cfg), B)
+                           shuffle_buffer=500, crop_size=a.crop, region_decode=region, sampling=sampling)
+        loader = make_loader(cfg)
+        rates = timed(loader, B)
+        return (*rates, _worker_memory_mb(loader))
 
     def run_d(cold, W):
         import webdataset as wds
@@ -228,7 +232,7 @@ def main() -> int:
         for cold in (False, True):
             label = f"{'cold' if cold else 'warm'}, {workers} worker{'s' if workers > 1 else ''}"
             reps = 1 if cold else a.repeats
-            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "d", "e")}
+            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "b_repl", "d", "e")}
             for r in range(reps):  # interleaved, so the machine's drift hits every pipeline alike
                 m["c"].append(run_c())
                 m["cs"].append(run_c_simplejpeg())
@@ -238,6 +242,7 @@ def main() -> int:
                     m["a"].append(run_a(cold, workers))
                 m["b"].append(run_b(cold, workers))
                 m["b_whole"].append(run_b(cold, workers, region=False))
+                m["b_repl"].append(run_b(cold, workers, sampling="replacement"))
                 m["d"].append(run_d(cold, workers))
                 if litdata is not None:
                     m["e"].append(run_e(cold, workers))
@@ -245,10 +250,12 @@ def main() -> int:
             cr = median(m["cr"]) if m["cr"] else None
             run = {"workers": workers, "cold": cold, "decode_limit": c, "decode_limit_simplejpeg": cs,
                    "region_decode_rate": cr}
-            for k in ("a", "b", "b_whole", "d", "e"):
+            for k in ("a", "b", "b_whole", "b_repl", "d", "e"):
                 if m[k]:
                     run[k + "_total"] = median(x[0] for x in m[k])
                     run[k + "_steady"] = median(x[1] for x in m[k])
+                    if len(m[k][0]) > 2:
+                        run[k + "_worker_mb"] = median(x[2] for x in m[k])
             fa, fb, fbw, fd = (run[k + "_steady"] for k in ("a", "b", "b_whole", "d"))
             run.update(b_over_a=fb / fa, b_over_d=fb / fd, per_worker_b_over_c=fb / workers / c,
                        per_worker_b_over_c_simplejpeg=fb / workers / cs, region_gain=fb / fbw,
@@ -264,6 +271,12 @@ def main() -> int:
                 run["b_over_e"] = fb / fe
                 print(f"[{label}]   (e) litdata                  {fe:6.0f} ({run['e_total']:.0f})   b/e {fb / fe:.2f}")
             print(f"[{label}]   (b) hodata, whole-image decode {fbw:4.0f} ({run['b_whole_total']:.0f})")
+            fr = run["b_repl_steady"]
+            run["epoch_over_replacement"] = fb / fr
+            print(f"[{label}]   (b) hodata, replacement sampling (before) {fr:4.0f} ({run['b_repl_total']:.0f}), "
+                  f"worker memory {run['b_repl_worker_mb']:.0f} MB anonymous")
+            print(f"[{label}]   (b) hodata, epoch sampling: worker memory {run['b_worker_mb']:.0f} MB anonymous; "
+                  f"epoch / replacement {fb / fr:.2f}")
             print(f"[{label}]   (b) hodata stream loader     {fb:6.0f} ({run['b_total']:.0f})   b/a {fb / fa:.2f}   "
                   f"b/d {fb / fd:.2f} ({run['b_over_d_total']:.2f})   per-worker b/c {fb / workers / c:.2f} "
                   f"(simplejpeg limit {fb / workers / cs:.2f})   region decoding {fb / fbw:.2f}x")
@@ -271,6 +284,21 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(res))
     return 0
+
+
+def _worker_memory_mb(loader) -> float:
+    """Mean anonymous resident memory (MB) of the loader's worker processes (RssAnon: what a
+    worker holds of its own; torch's libraries are shared with the parent), 0 in-process."""
+    procs = getattr(getattr(loader, "_it", None), "_workers", None) or []
+    sizes = []
+    for p in procs:
+        try:
+            for line in Path(f"/proc/{p.pid}/status").read_text().splitlines():
+                if line.startswith("RssAnon:"):
+                    sizes.append(int(line.split()[1]) / 1024)
+        except OSError:
+            pass
+    return float(np.mean(sizes)) if sizes else 0.0
 
 
 def _litdata():

@@ -40,6 +40,7 @@ PLAN_META = "plan.json"
 CARD = "README.md"
 CROISSANT = "croissant.json"
 FIXED_FILES = (MANIFEST, INDEX, REJECTS, SHARDINDEX, OBJECTS, OBJECTS_INFO)
+OFFSET_TABLES_KEPT = 32  # shards whose member offsets an Output keeps (LRU)
 
 
 # A shard name prefix is one plain file-name component: it is joined to the output folder, so a
@@ -296,15 +297,17 @@ class Output:
         return self._keys[key]
 
     def member_offsets(self, shard) -> dict:
-        """key -> {field: (offset, size)} of a shard (cached for the last few shards)."""
+        """key -> {field: (offset, size)} of a shard (kept for the last ``OFFSET_TABLES_KEPT`` shards read)."""
         from hodata import tario
 
         path = self.shard_file(shard)
-        if path not in self._offsets:
-            if len(self._offsets) >= 8:
+        table = self._offsets.pop(path, None)  # least recently used first: epoch sampling reads a
+        if table is None:                      # block's shards (a few dozen at most) in turn
+            if len(self._offsets) >= OFFSET_TABLES_KEPT:
                 self._offsets.pop(next(iter(self._offsets)))
-            self._offsets[path] = tario.sample_offsets(path)
-        return self._offsets[path]
+            table = tario.sample_offsets(path)
+        self._offsets[path] = table
+        return table
 
     def fields(self, key: str, shard=None) -> dict[str, bytes]:
         """The raw members of one sample ({field: bytes}), read by offset."""

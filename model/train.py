@@ -3,8 +3,8 @@
 A run is a list of stages (the paper's schedule: Adam 1e-4 for 400 epochs, then encoders frozen
 and 1e-5 for 100); ObMan pretraining and each fine-tuning are runs of their own, a fine-tuning
 run starting from the pretrained checkpoint (``init_from``). A run directory holds
-``last.pt`` (full resume: model, optimiser, stage, epoch, step — the loader continues its stream
-at that step), ``final.pt``, ``log.jsonl``, ``log.csv``, ``loss.png`` and ``eval.jsonl``.
+``last.pt`` (full resume: model, optimiser, stage, epoch, step and the loader's stream state —
+the loader goes on from that place of its pass, with any number of ranks and workers), ``final.pt``, ``log.jsonl``, ``log.csv``, ``loss.png`` and ``eval.jsonl``.
 Multi-GPU / multi-node: start it with ``torchrun``; ranks are taken from the environment, every
 rank trains on its own stream and evaluates its own block of the evaluation outputs.
 
@@ -12,8 +12,8 @@ Config keys (see ``pipelines/*.yaml``; an unknown key at any level is an error):
 
     name, out, seed, device, mano_dir (or $HODATA_MANO_DIR; "synthetic" = the test asset, demos only),
     train: [output dirs], weights, eval: [output dirs], model: {ModelConfig fields},
-    loader: {LoaderConfig fields: batch_size, num_workers, crop_size, epoch_batches, shuffle_buffer,
-             augment, flip_left, crop_scale, center_jitter, scale_sigma, scale_clip, rotation,
+    loader: {LoaderConfig fields: batch_size, num_workers, crop_size, epoch_batches, sampling, repeat,
+             choose, shuffle_buffer, shuffle_block, augment, flip_left, crop_scale, center_jitter, scale_sigma, scale_clip, rotation,
              color_jitter, object_points, pin_memory},
     stages: [{epochs, lr, freeze_encoders}], init_from, backbone_weights, require_backbone_weights,
     freeze_batchnorm, grad_clip, warmup_steps, amp (null | bf16 | fp16), channels_last,
@@ -50,7 +50,8 @@ TOP_KEYS = {"name", "out", "seed", "device", "mano_dir", "train", "weights", "ev
             "checkpoint_every", "max_steps", "allow_other_backbone_weights", "bn_recalibration_batches"}
 STAGE_KEYS = {"epochs", "lr", "freeze_encoders"}
 # LoaderConfig fields a config may set (the rest are decided by the trainer).
-LOADER_KEYS = {"batch_size", "num_workers", "crop_size", "epoch_batches", "shuffle_buffer", "augment", "flip_left",
+LOADER_KEYS = {"batch_size", "num_workers", "crop_size", "epoch_batches", "sampling", "repeat", "choose",
+               "shuffle_buffer", "shuffle_block", "augment", "flip_left",
                "crop_scale", "center_jitter", "scale_sigma", "scale_clip", "rotation", "color_jitter",
                "object_points", "pin_memory", "reduced_decode", "region_decode", "device_decode"}
 AMP_DTYPES = {None: None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -197,7 +198,8 @@ def default_device() -> torch.device:
     return torch.device("cuda")
 
 
-def make_loader(cfg: dict, dirs, mode: str, stage: int = 0, start_step: int = 0, pin_memory: bool = False):
+def make_loader(cfg: dict, dirs, mode: str, stage: int = 0, start_step: int = 0, pin_memory: bool = False,
+                resume_state: dict | None = None):
     from hodata.stream import LoaderConfig, make_loader as mk
 
     lc = {k: v for k, v in (cfg.get("loader") or {}).items() if k in LOADER_KEYS}
@@ -209,7 +211,8 @@ def make_loader(cfg: dict, dirs, mode: str, stage: int = 0, start_step: int = 0,
     if mode != "train":
         lc.pop("epoch_batches", None)
     return mk(LoaderConfig(dirs=list(dirs), mode=mode, weights=cfg.get("weights") if mode == "train" else None,
-                           seed=int(cfg.get("seed", 0)) + 1000 * stage, start_step=start_step, **lc))
+                           seed=int(cfg.get("seed", 0)) + 1000 * stage, start_step=start_step,
+                           resume_state=resume_state if mode == "train" else None, **lc))
 
 
 def _optimizer(net, lr: float, freeze: bool):
@@ -401,20 +404,26 @@ def train(cfg: dict, progress: bool = True) -> dict:
         ddp = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
         if ckpt is not None and si == state["stage"] and ckpt.get("optimizer") is not None:
             opt.load_state_dict(ckpt["optimizer"])
-        loader = make_loader(cfg, cfg["train"], "train", stage=si, start_step=state["step_in_stage"], pin_memory=cuda)
+        # After a resume the loader goes on from its saved state (any world size and workers),
+        # or — a checkpoint from before the state was saved — from step_in_stage.
+        loader = make_loader(cfg, cfg["train"], "train", stage=si, start_step=state["step_in_stage"], pin_memory=cuda,
+                             resume_state=state.get("loader"))
         for epoch in range(state["epoch"], int(st["epochs"])):
             set_train_mode(net, frozen, freeze_bn)
-            it = tqdm(loader, desc=f"{cfg.get('name', 'train')} stage {si} epoch {epoch}", disable=not progress or rank,
-                      leave=False)
-            # After a resume the loader's stream already continues at step_in_stage: run only
-            # what is left of this epoch.
-            remaining = len(loader) - (state["step_in_stage"] - epoch * len(loader))
+            # what is left of this epoch (all of it, but after a resume); no batch is fetched
+            # that is not trained on, so the loader's state is always that of the last step
+            remaining = len(loader)
+            it = tqdm(total=remaining, desc=f"{cfg.get('name', 'train')} stage {si} epoch {epoch}",
+                      disable=not progress or rank, leave=False)
+            batches = iter(loader)
             processed = 0
             window = {"t0": time.perf_counter(), "wait": 0.0, "samples": 0}
             t_fetch = time.perf_counter()
-            for bi, batch in enumerate(it):
-                if bi >= remaining or (max_steps and state["step"] >= max_steps):
+            for bi in range(remaining):
+                if max_steps and state["step"] >= max_steps:
                     break
+                batch = next(batches)
+                it.update(1)
                 window["wait"] += time.perf_counter() - t_fetch
                 processed += 1
                 b = to_device(batch, device, channels_last)
@@ -452,10 +461,13 @@ def train(cfg: dict, progress: bool = True) -> dict:
                         if not progress:  # no bar: a plain line per logged step, so a run is never silent
                             print(f"{cfg.get('name', 'train')}: step {state['step']} (stage {si}, epoch {epoch}) "
                                   f"loss {row['loss']:.1f}, {row['samples_per_s']:.1f} samples/s", flush=True)
+                state["loader"] = loader.state_dict()
                 every = int(cfg.get("checkpoint_every", 0) or 0)
                 if rank == 0 and every and state["step"] % every == 0:
                     save_checkpoint(last, net, opt, state, cfg)
                 t_fetch = time.perf_counter()
+            batches.close()
+            it.close()
             epoch_complete = processed >= remaining
             if epoch_complete:
                 state["epoch"] = epoch + 1

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from helpers import convert_dexycb, run_hodata
+from hodata.errors import UsageError
 
 pytest.importorskip("aiohttp")  # fsspec's HTTP backend (hodata[http])
 
@@ -71,9 +72,12 @@ def test_eval_and_train_streams_over_http_equal_the_local_ones(s0_val, server, t
             assert np.array_equal(a["image"].numpy(), b["image"].numpy())
             assert np.array_equal(a["joints3d"].numpy(), b["joints3d"].numpy())
     assert any(cache.iterdir())  # shards came through the cache
-    # train mode without a cache: shards streamed sequentially, the same stream, nothing on disk
+    # train mode without a cache: shards streamed sequentially (replacement sampling: epoch
+    # sampling reads by offset and refuses to run without one), the same stream, nothing on disk
     base = dict(mode="train", batch_size=8, num_workers=0, crop_size=64, object_points=16, epoch_batches=3,
-                shuffle_buffer=8)
+                shuffle_buffer=8, sampling="replacement")
+    with pytest.raises(UsageError, match="shard cache"):
+        make_loader(LoaderConfig(dirs=[url], cache_dir="off", **{**base, "sampling": "epoch"}))
     local = [b["key"] for b in make_loader(LoaderConfig(dirs=[s0_val], **base))]
     streamed = make_loader(LoaderConfig(dirs=[url], cache_dir="off", **base))
     assert all(o.cache is None for o in streamed.outputs)

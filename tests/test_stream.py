@@ -619,16 +619,17 @@ def test_batch_blocks_are_reused_only_after_the_image_is_let_go(outs, workers, m
     itself dropped) keep their pixels to the end of a long epoch (compared with copies taken on
     arrival), while the blocks of the images dropped at once are reused: in-process, a 60-batch
     epoch makes only a few."""
-    from hodata import stream
+    from hodata.stream import blocks
+    from hodata.stream import config as stream_config
 
     made = [0]
-    fresh = stream._batch_block
+    fresh = blocks._batch_block
 
     def counted(nbytes):
         made[0] += 1
         return fresh(nbytes)
 
-    monkeypatch.setattr(stream, "_batch_block", counted)
+    monkeypatch.setattr(blocks, "_batch_block", counted)
     cfg = LoaderConfig(dirs=[outs / "s0-val"], batch_size=4, num_workers=workers, epoch_batches=60,
                        shuffle_buffer=16, crop_size=32, object_points=10)
     kept, copies = [], []
@@ -654,7 +655,7 @@ def test_batch_blocks_are_reused_only_after_the_image_is_let_go(outs, workers, m
         # the pool's slots, at most one more for each kept image (its slot goes to a fresh block
         # when every slot is lent), and one for the first batch (its small arrays' room is known
         # only after it)
-        assert made[0] <= stream.BATCH_BLOCKS_PER_WORKER + 12 + 1, made[0]
+        assert made[0] <= stream_config.BATCH_BLOCKS_PER_WORKER + 12 + 1, made[0]
     pool = loader.dataset.pool
     lent_before = int((pool.lent > pool.returned).sum())
     del kept, batch, image

@@ -1,0 +1,200 @@
+"""Exact epochs: each pass a permutation (or the mixing rule's counts), the same global sequence
+for any number of ranks and workers, the remainder left out changing from pass to pass, and a
+resumable state that goes on at another world size with nothing twice and nothing lost."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from helpers import run_hodata  # noqa: E402
+from hodata.errors import UsageError  # noqa: E402
+from hodata.stream import LoaderConfig, make_loader  # noqa: E402
+from hodata.stream import plan  # noqa: E402
+
+B = 4  # per-rank batch of the loader tests
+
+
+# --- the plan alone (no images) ---------------------------------------------------------------
+def _shard_ids(sizes):
+    return np.repeat(np.arange(len(sizes)), sizes)
+
+
+def test_a_pass_is_a_permutation_that_changes_with_the_pass_and_the_seed():
+    groups = [plan.shard_groups(_shard_ids([20, 20, 7, 20, 13]))]
+    out0, row0 = plan.pass_order(groups, [80], seed=5, pass_=0, block=16)
+    assert sorted(row0.tolist()) == list(range(80)) and set(out0.tolist()) == {0}
+    _, again = plan.pass_order(groups, [80], seed=5, pass_=0, block=16)
+    _, row1 = plan.pass_order(groups, [80], seed=5, pass_=1, block=16)
+    _, other_seed = plan.pass_order(groups, [80], seed=6, pass_=0, block=16)
+    assert np.array_equal(row0, again)
+    assert not np.array_equal(row0, row1) and not np.array_equal(row0, other_seed)
+    assert sorted(row1.tolist()) == list(range(80))
+
+
+def test_shard_groups_follow_storage_order():
+    ids = np.array([2, 2, 0, 0, 0, 1])  # shard names numbered by first appearance need not be in order
+    groups = plan.shard_groups(ids)
+    assert [g.tolist() for g in groups] == [[0, 1], [2, 3, 4], [5]]
+
+
+def test_blocks_keep_reads_within_a_few_shards():
+    """After the shard shuffle the pass is cut into blocks; each block's places come from the
+    few consecutive units it covers: a block of 40 over shards of 20 touches at most 3."""
+    ids = _shard_ids([20] * 30)
+    out, row = plan.pass_order([plan.shard_groups(ids)], [600], seed=1, pass_=0, block=40)
+    for lo in range(0, 600, 40):
+        assert len(set(ids[row[lo:lo + 40]].tolist())) <= 3
+    # ... and within the block the order is shuffled, not the storage order
+    assert not np.array_equal(np.sort(row[:40]), row[:40])
+
+
+@pytest.mark.parametrize("spec, counts", [
+    ({}, [10, 40]),                          # every sample once
+    ({"repeat": [3, 0.5]}, [30, 20]),        # output 0 three times, half of output 1
+    ({"choose": [5, 40]}, [5, 40]),
+    ({"weights": [1, 1]}, [25, 25]),         # equal shares of a pass as long as both once
+    ({"weights": [1, 4]}, [10, 40]),
+])
+def test_mixing_rules_give_the_counts_worked_out_by_hand(spec, counts):
+    assert plan.pass_counts([10, 40], **spec) == counts
+
+
+def test_a_repeated_output_comes_whole_and_a_fraction_is_drawn_anew_each_pass():
+    groups = [plan.shard_groups(_shard_ids([5, 5])), plan.shard_groups(_shard_ids([20, 20]))]
+    counts = plan.pass_counts([10, 40], repeat=[3, 0.5])
+    chosen = []
+    for p in range(2):
+        out, row = plan.pass_order(groups, counts, seed=0, pass_=p, block=64)
+        assert len(out) == 50
+        zero = np.bincount(row[out == 0], minlength=10)
+        assert zero.tolist() == [3] * 10  # every sample of output 0 exactly three times
+        one = row[out == 1]
+        assert len(one) == 20 and len(set(one.tolist())) == 20  # half of output 1, no repeats
+        chosen.append(set(one.tolist()))
+    assert chosen[0] != chosen[1]
+
+
+def test_bad_mixing_rules_are_refused():
+    for kw in ({"repeat": [1]}, {"repeat": [-1, 1]}, {"weights": [0, 0]}, {"repeat": [1, 1], "weights": [1, 1]}):
+        with pytest.raises(ValueError):
+            plan.pass_counts([10, 40], **kw)
+
+
+def test_positions_after_steps():
+    # 160 samples, 3 ranks x 4: 13 global batches a pass (156 places), 4 left out
+    assert plan.batches_in_pass(160, 0, 3, 4) == 13
+    assert plan.position_after(0, 160, 3, 4) == (0, 0)
+    assert plan.position_after(5, 160, 3, 4) == (0, 60)
+    assert plan.position_after(13, 160, 3, 4) == (1, 0)
+    assert plan.position_after(27, 160, 3, 4) == (2, 12)
+    assert [p.tolist() for p in plan.rank_batches(30, 6, 1, 2, 4)] == [[10, 11, 12, 13], [18, 19, 20, 21], [26, 27, 28, 29]]
+
+
+# --- the loader ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def out160(dex_tree, tmp_path_factory):
+    base = tmp_path_factory.mktemp("epochs")
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", base / "s0-val",
+               "--shard-size", "20", "--workers", "2", "--no-progress", check=0)
+    return base / "s0-val"
+
+
+def _cfg(out, **kw):
+    base = dict(dirs=[out], batch_size=B, crop_size=16, object_points=4, seed=3, augment=False, shuffle_block=48)
+    base.update(kw)
+    return LoaderConfig(**base)
+
+
+def _global(loaders, epochs=1):
+    """The global sequence of keys: batch g of rank 0, of rank 1, ..., then batch g + 1."""
+    out = []
+    for _ in range(epochs):
+        per_rank = [[b["key"] for b in loader] for loader in loaders]
+        assert len({len(x) for x in per_rank}) == 1  # every rank the same number of batches
+        out += [k for g in range(len(per_rank[0])) for r in range(len(loaders)) for k in per_rank[r][g]]
+    return out
+
+
+def test_every_sample_once_per_pass_for_any_ranks_and_workers(out160):
+    single = _global([make_loader(_cfg(out160, num_workers=0))], epochs=2)
+    first, second = single[:160], single[160:]
+    assert len(set(first)) == 160 and sorted(first) == sorted(second) and first != second
+    for world, workers in ((2, 2), (3, 1)):
+        loaders = [make_loader(_cfg(out160, num_workers=workers, rank=r, world_size=world)) for r in range(world)]
+        seq = _global(loaders)
+        kept = 160 // (world * B) * world * B
+        assert seq == first[:kept]  # the same global order, less the remainder
+
+
+def test_the_remainder_left_out_changes_from_pass_to_pass(out160):
+    loaders = [make_loader(_cfg(out160, num_workers=0, rank=r, world_size=3)) for r in range(3)]
+    everything = set(_global([make_loader(_cfg(out160, num_workers=0))]))
+    left_out = []
+    for _ in range(2):
+        seq = _global(loaders)
+        assert len(seq) == 156 and len(set(seq)) == 156
+        left_out.append(everything - set(seq))
+    assert len(left_out[0]) == len(left_out[1]) == 4 and left_out[0] != left_out[1]
+
+
+def test_augmentation_draws_do_not_depend_on_the_layout(out160):
+    one = next(iter(make_loader(_cfg(out160, num_workers=0, augment=True))))
+    three = next(iter(make_loader(_cfg(out160, num_workers=2, augment=True, rank=0, world_size=3))))
+    assert one["key"] == three["key"]
+    assert torch.equal(one["image"], three["image"]) and torch.equal(one["joints2d"], three["joints2d"])
+
+
+def test_resume_at_another_world_size_and_worker_count_completes_the_pass(out160):
+    before_loaders = [make_loader(_cfg(out160, num_workers=1, rank=r, world_size=2)) for r in range(2)]
+    before = []
+    iters = [iter(x) for x in before_loaders]
+    for _ in range(7):  # 7 batches a rank: 56 places
+        before += [k for it in iters for k in next(it)["key"]]
+    state = json.loads(json.dumps(before_loaders[0].state_dict()))
+    assert state == before_loaders[1].state_dict() | {"world_size": 2}
+    assert (state["pass"], state["place"]) == (0, 56)
+    after_loaders = [make_loader(_cfg(out160, num_workers=2, rank=r, world_size=3, resume_state=state))
+                     for r in range(3)]
+    assert {len(x) for x in after_loaders} == {(160 - 56) // 12}
+    after = _global(after_loaders)
+    whole = before + after
+    assert len(set(whole)) == len(whole)  # nothing twice
+    assert 160 - len(whole) < 3 * B  # nothing lost but the last global batch's remainder
+    single = _global([make_loader(_cfg(out160, num_workers=0))])
+    assert whole == single[:len(whole)]  # and in the one global order
+    # the next epoch is a whole pass again, at the new layout
+    nxt = _global(after_loaders)
+    assert len(nxt) == 156 and nxt == _global([make_loader(_cfg(out160, num_workers=0))], epochs=2)[160:316]
+
+
+def test_a_state_for_other_outputs_is_refused(out160):
+    state = make_loader(_cfg(out160, num_workers=0)).state_dict()
+    with pytest.raises(UsageError, match="passes of"):
+        make_loader(_cfg(out160, num_workers=0, repeat=[2], resume_state=state))
+    with pytest.raises(UsageError, match="sampling"):
+        make_loader(_cfg(out160, num_workers=0, sampling="replacement", resume_state=state))
+    with pytest.raises(UsageError, match="holds no batch"):
+        make_loader(_cfg(out160, num_workers=0, batch_size=200))
+
+
+def test_an_output_repeated_three_times_comes_three_times_a_pass(out160):
+    seq = _global([make_loader(_cfg(out160, num_workers=1, repeat=[3], shuffle_block=480))])
+    counts = {k: seq.count(k) for k in set(seq)}
+    assert len(seq) == 480 and set(counts.values()) == {3} and len(counts) == 160
+
+
+def test_replacement_sampling_stays_available(out160):
+    """The endless stream of shards drawn with replacement: about 1 − 1/e of the samples in a
+    pass's worth of batches (the reason it is no longer the default)."""
+    seq = _global([make_loader(_cfg(out160, num_workers=0, sampling="replacement", epoch_batches=40,
+                                    shuffle_buffer=16))])
+    assert len(seq) == 160 and len(set(seq)) < 150
+
+
+def test_the_readmes_worked_mixing_example():
+    # ObMan train 141,550 with a DexYCB⁻ train of 100,000: shares 3 : 1 of 241,550 places
+    assert plan.pass_counts([141_550, 100_000], weights=[3, 1]) == [181_162, 60_388]
+    assert plan.pass_counts([141_550, 100_000], repeat=[1, 2]) == [141_550, 200_000]
