@@ -102,6 +102,23 @@ def manifest_problems(m) -> list[str]:
     return out
 
 
+# What the manifest records of the other fixed files (their sha256) and of its own content, so
+# ``hodata verify`` notices an edited licence or filter, a doctored index column or an emptied
+# rejects file. Not a signature: whoever edits a file can write its new digest too.
+CHECKSUMMED_FILES = (INDEX, REJECTS, SHARDINDEX, OBJECTS, OBJECTS_INFO)
+FILE_DIGESTS = "file_sha256"
+MANIFEST_DIGEST = "manifest_sha256"
+
+
+def manifest_digest(m: dict) -> str:
+    """The sha256 of a manifest's content (canonical JSON of every key but ``MANIFEST_DIGEST``)."""
+    import hashlib
+    import json
+
+    body = {k: v for k, v in m.items() if k != MANIFEST_DIGEST}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True).encode()).hexdigest()
+
+
 def read_manifest(d) -> dict:
     """The manifest of output ``d`` (a folder or a URL) as a dict; UsageError naming the problem
     otherwise."""
@@ -271,7 +288,15 @@ class Output:
 
         if not self.index_path.is_file():
             raise UsageError(f"{self.dir}: no {INDEX}")
-        return pq.read_table(self.index_path, columns=columns)
+        try:
+            table = pq.read_table(self.index_path, columns=columns)
+        except Exception as e:  # noqa: BLE001 - ArrowInvalid (garbage, a column gone), OSError: one line
+            raise UsageError(f"{self.dir}/{INDEX}: unreadable ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                             "run hodata verify") from None
+        if table.num_rows != self.size and not self.manifest.get("dry_run"):
+            raise UsageError(f"{self.dir}/{INDEX}: {table.num_rows} rows, the shards hold {self.size} samples; "
+                             "run hodata verify")
+        return table
 
     def objects(self):
         """The object table (``hodata.objects.ObjectTable``), or None when the output has none."""

@@ -163,6 +163,24 @@ def upload(src: Path, url: str) -> None:
     _retrying(f"uploading {src} to {url}", put)
 
 
+PROBE_NAME = ".hodata-write-probe"
+
+
+def check_writable(url: str) -> None:
+    """Write and remove a small marker under ``url``, so a destination that cannot be written (a
+    bucket that does not exist, no permission) is named before any work, in one line."""
+    fs = _filesystem(url)
+    marker = join(url, PROBE_NAME)
+    try:
+        _retrying(f"writing {marker}", lambda: fs.pipe_file(marker, b"hodata"))
+        _retrying(f"removing {marker}", lambda: fs.rm_file(marker))
+    except Exception as e:  # noqa: BLE001 - NoSuchBucket, AccessDenied, RemoteError after retries
+        msg = str(e).splitlines()[0][:200] if str(e) else ""
+        raise UsageError(f"--out {url}: cannot write there ({type(e).__name__}{': ' + msg if msg else ''})") from None
+    finally:
+        fs.invalidate_cache()
+
+
 def remove(url: str) -> None:
     fs = _filesystem(url)
     _retrying(f"removing {url}", lambda: fs.rm_file(url) if fs.exists(url) else None)

@@ -28,15 +28,17 @@ import pyarrow.parquet as pq
 
 from hodata import images, objects as objects_mod, schema
 from hodata.errors import SampleError, UsageError
-from hodata.files import sha256_file
+from hodata.files import is_temp_name, sha256_file
 from hodata.tario import iter_tar_samples
-from hodata.output import INDEX, MANIFEST, manifest_problems, OBJECTS, OBJECTS_INFO, PLAN_DIR, PLAN_TABLE, REJECTS, SHARDINDEX
+from hodata.output import (CHECKSUMMED_FILES, FILE_DIGESTS, INDEX, MANIFEST, MANIFEST_DIGEST, OBJECTS, OBJECTS_INFO,
+                           PLAN_DIR, PLAN_TABLE, REJECTS, SHARDINDEX, manifest_digest, manifest_problems)
 
 
 @dataclass
 class Report:
     out: Path
     problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # worth knowing, not wrong (the output is still OK)
     shards: int = 0
     samples: int = 0
 
@@ -45,15 +47,17 @@ class Report:
         return not self.problems
 
     def lines(self) -> list[str]:
+        notes = [f"  warning: {w}" for w in self.warnings]
         if self.ok:
-            return [f"OK {self.out}: {self.shards} shards, {self.samples} samples verified"]
-        return [f"FAILED {self.out}: {len(self.problems)} problem(s)"] + [f"  {p}" for p in self.problems]
+            return [f"OK {self.out}: {self.shards} shards, {self.samples} samples verified"] + notes
+        return [f"FAILED {self.out}: {len(self.problems)} problem(s)"] + [f"  {p}" for p in self.problems] + notes
 
 
 def check_shard(out: Path, sh: dict, expected_keys: list[str], extras: tuple, decode_images: bool,
-                url: str | None = None) -> dict:
+                url: str | None = None, dataset: str | None = None) -> dict:
     """Problems and sample count of one shard (runs in a worker). ``url``: the shard of a remote
-    output, fetched into ``out`` for the check and removed after it."""
+    output, fetched into ``out`` for the check and removed after it; ``dataset``: the manifest's,
+    which every sample must name."""
     if url is not None:
         from hodata import remote
 
@@ -65,7 +69,7 @@ def check_shard(out: Path, sh: dict, expected_keys: list[str], extras: tuple, de
         except OSError as e:
             return {"problems": [f"{sh['name']}: unreadable ({e})"], "samples": 0, "fields": None}
         try:
-            return check_shard(out, sh, expected_keys, extras, decode_images)
+            return check_shard(out, sh, expected_keys, extras, decode_images, dataset=dataset)
         finally:
             path.unlink(missing_ok=True)
     problems: list[str] = []
@@ -93,6 +97,8 @@ def check_shard(out: Path, sh: dict, expected_keys: list[str], extras: tuple, de
                     s = schema.decode(fields)
                     if s.key != key:
                         raise SampleError(f"meta.json key {s.key!r} != member key")
+                    if dataset is not None and s.dataset != dataset:
+                        raise SampleError(f"dataset {s.dataset!r}, but the manifest's is {dataset!r}")
                     found = schema.validate(s, expected_extras=extras)
                     if found:
                         raise SampleError("; ".join(found))
@@ -116,6 +122,31 @@ def check_shard(out: Path, sh: dict, expected_keys: list[str], extras: tuple, de
     except Exception as e:  # noqa: BLE001
         return {"problems": problems + [f"{sh['name']}: could not be checked ({type(e).__name__}: {e})"],
                 "samples": len(keys), "fields": None}
+
+
+def _digest_problems(out: Path, manifest: dict, warnings: list) -> list[str]:
+    """The manifest's record of its own content and of the other fixed files, checked."""
+    if MANIFEST_DIGEST not in manifest:
+        warnings.append("the manifest records no checksums (converted by an older hodata): its content and the "
+                        "index, rejects and object files could not be checked against them")
+        return []
+    problems = []
+    if manifest[MANIFEST_DIGEST] != manifest_digest(manifest):
+        problems.append(f"{MANIFEST}: its content does not match its own checksum (edited after the conversion)")
+    recorded = manifest.get(FILE_DIGESTS)
+    if not isinstance(recorded, dict):
+        return problems + [f"{MANIFEST}: {FILE_DIGESTS} missing or not a mapping"]
+    for name in CHECKSUMMED_FILES:
+        path = out / name
+        if name not in recorded:
+            if path.is_file():
+                problems.append(f"{name}: present, but the manifest records no checksum of it")
+            continue
+        if not path.is_file():
+            problems.append(f"{name}: missing (the manifest records its checksum)")
+        elif sha256_file(path) != recorded[name]:
+            problems.append(f"{name}: sha256 does not match the manifest's (changed after the conversion)")
+    return problems
 
 
 def _check_shard_job(args):
@@ -245,16 +276,17 @@ def verify(out, decode_images: bool = True, workers: int = 1, progress: bool = F
 def _verify(out: Path, decode_images: bool, workers: int, progress: bool, url: str | None) -> Report:
     rep = Report(out)
     mpath = out / MANIFEST
+    shown = f"{url}/{MANIFEST}" if url else mpath  # a remote output's files are named by URL, not the mirror's
     if not mpath.is_file():
-        rep.problems.append(f"{mpath}: missing (not a hodata output, or the conversion is incomplete)")
+        rep.problems.append(f"{shown}: missing (not a hodata output, or the conversion is incomplete)")
         return rep
     try:
         manifest = json.loads(mpath.read_text())
     except (ValueError, RecursionError) as e:
-        rep.problems.append(f"{mpath}: not JSON ({type(e).__name__}: {e})")
+        rep.problems.append(f"{shown}: not JSON ({type(e).__name__}: {e})")
         return rep
     if isinstance(manifest, dict) and manifest.get("dry_run"):
-        rep.problems.append(f"{mpath}: a --dry-run plan, no shards to verify")
+        rep.problems.append(f"{shown}: a --dry-run plan, no shards to verify")
         return rep
     structural = manifest_problems(manifest)
     if structural:
@@ -267,7 +299,7 @@ def _verify(out: Path, decode_images: bool, workers: int, progress: bool, url: s
         index_table = pq.read_table(out / INDEX)
         index = index_table.select(["key", "shard"]).to_pylist()
     except Exception as e:  # noqa: BLE001
-        rep.problems.append(f"{out / INDEX}: unreadable ({type(e).__name__}: {e})")
+        rep.problems.append(f"{f'{url}/{INDEX}' if url else out / INDEX}: unreadable ({type(e).__name__}: {e})")
         return rep
     by_shard: dict[str, list[str]] = {}
     for r in index:
@@ -276,7 +308,7 @@ def _verify(out: Path, decode_images: bool, workers: int, progress: bool, url: s
     from hodata import remote
 
     jobs = [(out, sh, by_shard.get(sh["name"], []), extras, decode_images,
-             remote.join(url, sh["name"]) if url else None) for sh in manifest["shards"]]
+             remote.join(url, sh["name"]) if url else None, manifest["dataset"]) for sh in manifest["shards"]]
     from hodata.progress import progress as make_progress
 
     bar = make_progress(len(jobs), f"verify {url.rsplit('/', 1)[-1] if url else out.name}", "shard", enabled=progress)
@@ -309,6 +341,15 @@ def _verify(out: Path, decode_images: bool, workers: int, progress: bool, url: s
     unlisted = sorted(n for n in present if n not in listed)
     if unlisted:
         rep.problems.append(f"{len(unlisted)} .tar files not listed in the manifest: {', '.join(unlisted[:5])}")
+    rep.problems += _digest_problems(out, manifest, rep.warnings)
+    stray = sorted(n for n in (p.name for p in out.iterdir()) if is_temp_name(n)) if url is None else []
+    if stray:
+        rep.warnings.append(f"{len(stray)} temporary file(s) of an unfinished write (another host's, or a process "
+                            f"still running): {', '.join(stray[:5])}")
+    datasets = set(index_table.column("dataset").unique().to_pylist()) if "dataset" in index_table.column_names else set()
+    if datasets - {manifest["dataset"]}:
+        rep.problems.append(f"index.parquet rows of dataset {sorted(datasets - {manifest['dataset']})}, "
+                            f"but the manifest is {manifest['dataset']!r}")
     rep.problems += _index_problems(out, manifest, index_table)
     rep.problems += _objects_problems(out, manifest, index_table)
     rep.problems += _shardindex_problems(out, manifest)

@@ -292,3 +292,97 @@ def test_a_jpeg_with_a_payload_after_its_end_is_accepted_and_a_truncated_one_is_
     assert images.probe(with_thumb)[0] == "jpg"
     with pytest.raises(SampleError, match="truncated"):
         images.probe(with_thumb[: len(with_thumb) - 100])
+
+
+# --- edits verify did not notice; the index's edges in the loader ----------------------------------
+def _edited(minus_val, tmp_path, edit):
+    import json
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "out"
+    shutil.copytree(minus_val, out)
+    m = json.loads((out / "manifest.json").read_text())
+    if edit in ("licence", "dataset", "preset"):
+        m[edit] = "CC0 (edited)" if edit == "licence" else "something else"
+    elif edit == "filters":
+        m["filters"][-1]["count"] = m["filters"][-1].get("count", 0) + 1
+    elif edit == "index_x1000":
+        t = pq.read_table(out / "index.parquet")
+        i = t.column_names.index("hand_obj_dist_mm")
+        pq.write_table(t.set_column(i, "hand_obj_dist_mm", pa_multiply(t.column(i), 1000.0)), out / "index.parquet")
+    elif edit == "rejects_edited":
+        rej = out / "rejects.jsonl"
+        rej.write_text("" if rej.read_text() else '{"key": "x", "reason": "made up"}\n')
+    elif edit == "objects_json_deleted":
+        (out / "objects.json").unlink()
+    if edit in ("licence", "dataset", "preset", "filters"):
+        (out / "manifest.json").write_text(json.dumps(m))
+    return out
+
+
+def pa_multiply(column, factor):
+    import pyarrow.compute as pc
+
+    return pc.multiply(column, factor)
+
+
+@pytest.mark.parametrize("edit, words", [
+    ("licence", "does not match its own checksum"),
+    ("dataset", "does not match its own checksum"),
+    ("preset", "does not match its own checksum"),
+    ("filters", "does not match its own checksum"),
+    ("index_x1000", "index.parquet: sha256 does not match"),
+    ("rejects_edited", "rejects.jsonl: sha256 does not match"),
+    ("objects_json_deleted", "objects.json: missing"),
+])
+def test_verify_notices_edits_of_the_fixed_files(minus_val, tmp_path, edit, words):
+    out = _edited(minus_val, tmp_path, edit)
+    p = run_hodata("verify", out, "--no-decode")
+    assert p.returncode == 1 and words in p.stdout, p.stdout
+    assert "Traceback" not in p.stderr
+
+
+def test_verify_warns_of_temp_files_and_of_a_manifest_without_checksums(minus_val, tmp_path):
+    import json
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(minus_val, out)
+    first = sorted(out.glob("*.tar"))[0]
+    shutil.copy(first, out / f".{first.name}.tmp-otherhost-4242")  # another host's unfinished write
+    p = run_hodata("verify", out, "--no-decode")
+    assert p.returncode == 0 and "warning: 1 temporary file" in p.stdout and "otherhost" in p.stdout, p.stdout
+    m = json.loads((out / "manifest.json").read_text())
+    assert set(m["file_sha256"]) == {"index.parquet", "rejects.jsonl", "shardindex.json", "objects.npz",
+                                     "objects.json"}
+    del m["file_sha256"], m["manifest_sha256"]  # as an older hodata wrote it
+    (out / "manifest.json").write_text(json.dumps(m))
+    p = run_hodata("verify", out, "--no-decode")
+    assert p.returncode == 0 and "records no checksums" in p.stdout, p.stdout
+
+
+@pytest.mark.parametrize("damage", ["garbage", "no_key_column", "rows_dropped"])
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_the_loader_refuses_a_damaged_index_in_one_line(minus_val, tmp_path, damage, mode):
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from hodata.errors import UsageError
+
+    torch = pytest.importorskip("torch")  # noqa: F841
+    from hodata.stream import LoaderConfig, make_loader
+
+    out = tmp_path / "out"
+    shutil.copytree(minus_val, out)
+    index = out / "index.parquet"
+    if damage == "garbage":
+        index.write_bytes(b"PAR1" + bytes(range(256)) * 4 + b"PAR1")
+    else:
+        t = pq.read_table(index)
+        pq.write_table(t.drop_columns(["key"]) if damage == "no_key_column" else t.slice(0, 3), index)
+    with pytest.raises(UsageError, match="index.parquet") as e:
+        make_loader(LoaderConfig(dirs=[out], mode=mode, batch_size=2, num_workers=0, crop_size=32))
+    assert "\n" not in str(e.value)

@@ -120,16 +120,22 @@ def test_forward_shapes_and_overfitting(mano_right, minus_val):
 def test_checkpoint_resumes_to_the_identical_next_loss(minus_val, tmp_path):
     from hodata.model.train import train
 
-    def cfg(out, max_steps):
+    def cfg(out, max_steps, workers=0):
         return {"name": "t", "out": str(out), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
                 "model": {"node_features": 4, "object_classes": 20},
-                "loader": {"batch_size": 4, "num_workers": 0, "crop_size": 64, "shuffle_buffer": 8, "epoch_batches": 3},
+                "loader": {"batch_size": 4, "num_workers": workers, "crop_size": 64, "epoch_batches": 3},
                 "stages": [{"epochs": 2, "lr": 1e-4}], "max_steps": max_steps, "checkpoint_every": 1, "log_every": 1}
 
     with pytest.warns(UserWarning):
         full = train(cfg(tmp_path / "full", 5), progress=False)["log"]
         train(cfg(tmp_path / "part", 4), progress=False)  # stops after step 4 (inside epoch 2)
-        resumed = train(cfg(tmp_path / "part", 5), progress=False)["log"]
+        state = torch.load(tmp_path / "part" / "last.pt", weights_only=True)["state"]["loader"]
+        # the loader's place after 4 batches of 4 (one rank): 16 places into pass 0, or into pass 1
+        # when a pass holds fewer than 5 batches; the epoch of 3 batches is 1 batch in
+        per_pass = state["pass_size"] // 4
+        assert (state["pass"], state["place"], state["in_epoch"]) == (4 // per_pass, 4 % per_pass * 4, 1)
+        # resumed with another worker count: the same batches, so the same next loss
+        resumed = train(cfg(tmp_path / "part", 5, workers=1), progress=False)["log"]
     assert [r["step"] for r in full] == [1, 2, 3, 4, 5]
     assert resumed[-1]["step"] == 5
     assert resumed[-1]["loss"] == pytest.approx(full[-1]["loss"], rel=1e-6)

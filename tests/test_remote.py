@@ -102,6 +102,9 @@ def test_verify_and_stats_over_http_with_failing_requests(s0_val, server, tmp_pa
     assert (tmp_path / "one.png").stat().st_size > 1000
     p = run_hodata("eval", "dexycb", "--split-dir", url, "--results", tmp_path / "none.txt", "--out", tmp_path / "e")
     assert p.returncode == 2 and "none.txt" in p.stderr  # the split was read over HTTP; the results file is missing
+    # an output that is not there is named by its URL, not by the local mirror verify reads it into
+    rep = verify(url + "-gone")
+    assert not rep.ok and rep.problems[0].startswith(url + "-gone/manifest.json: missing"), rep.problems
     # a shard that is gone: reported like a missing local shard, nothing hangs
     (served / shards[0]).unlink()
     rep = verify(url)

@@ -139,3 +139,14 @@ def test_a_bucket_prefix_with_other_data_or_another_conversion_is_refused(s3, de
     p = _convert(dex_tree, "s3://bucket/o", "--shard-size", "30", check=2, staging=tmp_path / "z")
     assert "holds a different conversion" in p.stderr and "shard_size" in p.stderr
     assert "AWS_SECRET" not in p.stderr and "AWS_ACCESS" not in p.stderr  # credentials never printed
+
+
+def test_a_destination_that_cannot_be_written_is_named_before_any_work(s3, dex_tree, tmp_path):
+    staging = tmp_path / "staging"
+    p = _convert(dex_tree, "s3://nosuchbucket/x", check=2, staging=staging)
+    lines = [x for x in p.stderr.splitlines() if x.strip() and "warning:" not in x]  # the small tree's
+    assert len(lines) == 1 and "s3://nosuchbucket/x" in lines[0] and "cannot write there" in lines[0], p.stderr
+    assert not list(staging.glob("**/*.tar"))  # nothing converted first
+    # a writable prefix: the probe leaves nothing behind
+    _convert(dex_tree, "s3://bucket/probe-ok", staging=tmp_path / "ok")
+    assert not any(n.endswith(".hodata-write-probe") for n in s3.find("bucket/probe-ok"))

@@ -15,7 +15,8 @@ from hodata import __version__, schema
 from hodata.conversion.options import ConvertOptions, image_options
 from hodata.conversion.plan import Plan, json_bytes, write_parquet
 from hodata.files import atomic_write_bytes, sha256_file, temp_path
-from hodata.output import CARD, INDEX, MANIFEST, OBJECTS, OBJECTS_INFO, REJECTS, SHARDINDEX, shard_name, stats_name
+from hodata.output import (CARD, CHECKSUMMED_FILES, FILE_DIGESTS, INDEX, MANIFEST, MANIFEST_DIGEST, OBJECTS,
+                           OBJECTS_INFO, REJECTS, SHARDINDEX, manifest_digest, shard_name, stats_name)
 from hodata.sources.base import Preset, Source
 
 
@@ -111,6 +112,8 @@ def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, pl
         "shard_size": opts.shard_size, "num_shards": len(shards), "shards": shards,
         **source.manifest_extra(preset),
     }
+    manifest[FILE_DIGESTS] = {n: sha256_file(out / n) for n in CHECKSUMMED_FILES if (out / n).is_file()}
+    manifest[MANIFEST_DIGEST] = manifest_digest(manifest)
     atomic_write_bytes(out / MANIFEST, json_bytes(manifest))
     if not dry_run:
         _write_card(out)

@@ -41,7 +41,8 @@ def staging_dir(url: str, given=None) -> Path:
 def prepare(url: str, fp: dict, resume: bool) -> None:
     """The bucket side of ``ownership.prepare``: refuse a prefix that holds something else or a
     different conversion (unless not resuming: then remove what that conversion wrote)."""
-    names = remote.listing(url)
+    remote.check_writable(url)  # before any work: a missing bucket is one line now, not tracebacks later
+    names = [n for n in remote.listing(url) if n != remote.PROBE_NAME]
     plan_url = remote.join(remote.join(url, PLAN_DIR), PLAN_META)
     old = None
     if PLAN_DIR in names:
