@@ -38,9 +38,14 @@ def hf_configs(preset: str) -> str:
             f"  - split: {hf_split_name(preset)}\n    path: \"*.tar\"\n")
 
 
-def _with_configs(text: str, preset: str) -> str:
+def _with_configs(text: str, preset: str, samples: int | None = None) -> str:
+    """The card with its Hugging Face ``configs`` (pointing at this output's shards) and, given the
+    output's sample count, its ``size_categories`` (the template's is the whole dataset's)."""
     m = re.match(r"^---\n(.*?)\n---\n", text, re.S)
     front = re.sub(r"(?ms)^configs:\n(?:[ -].*\n?)*", "", m.group(1) + "\n").rstrip("\n")
+    if samples is not None:
+        front = re.sub(r"(?m)^size_categories:\n(?:- .*\n?)*", f"size_categories:\n- {_size_category(samples)}\n",
+                       front + "\n").rstrip("\n")
     return f"---\n{front}\n{hf_configs(preset)}---\n" + text[m.end():]
 
 
@@ -111,7 +116,7 @@ def fill_card(out_dir, template=None, dest=None) -> Path:
     if BEGIN not in text or END not in text:
         raise UsageError(f"{template}: has no {BEGIN} ... {END} block")
     i, j = text.index(BEGIN), text.index(END) + len(END)
-    filled = _with_configs(text[:i] + counts_block(stats) + text[j:], stats["preset"] or "train")
+    filled = _with_configs(text[:i] + counts_block(stats) + text[j:], stats["preset"] or "train", stats["samples"])
     from hodata.output import CARD, CROISSANT
 
     from hodata import croissant

@@ -69,6 +69,8 @@ def _add_convert_args(p: argparse.ArgumentParser) -> None:
                    help="discard what --out holds and start again")
     p.add_argument("--dry-run", action="store_true", help="write only the plan (index.parquet), read no images")
     p.add_argument("--strict", action="store_true", help="stop at the first bad sample")
+    p.add_argument("--allow-empty", action="store_true",
+                   help="write an output even when the preset selects no sample of this tree (an error otherwise)")
     p.add_argument("--with", dest="extras", default="", help="extras, comma-separated: depth,seg")
     p.add_argument("--image-format", choices=("source", "jpg", "png"), default="source",
                    help="source (default) stores the file's bytes unchanged; jpg/png re-encode, e.g. to save space")
@@ -112,7 +114,8 @@ def cmd_convert(args) -> int:
     opts = ConvertOptions(out=out, remote_out=remote_out, name=check_name(source.default_name(preset) if args.name is None else args.name),
                           shard_size=args.shard_size, workers=args.workers, partition=args.partition, resume=args.resume, strict=args.strict,
                           dry_run=args.dry_run, extras=extras, progress=not args.no_progress,
-                          image_format=args.image_format, jpeg_quality=args.jpeg_quality, max_side=args.max_side)
+                          image_format=args.image_format, jpeg_quality=args.jpeg_quality, max_side=args.max_side,
+                          allow_empty=args.allow_empty)
     for w in source.warnings:
         print(f"hodata: warning: {w}", file=sys.stderr)
     try:
@@ -284,7 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
     cd.add_argument("--template", type=Path, help="card template (default: data_cards/<dataset>.md)")
     cd.add_argument("--out", type=Path, help="destination (default: DIR/README.md)")
     cd.set_defaults(func=cmd_card)
-    pl = sub.add_parser("pipeline", help="run a recipe of stages (convert, verify, stats, train, evaluate)")
+    pl = sub.add_parser("pipeline", help="run a recipe of stages (convert, verify, stats, train, evaluate)",
+                        description="Run a recipe's stages in order, skipping those whose done_when files exist. "
+                        "Relative paths in a recipe resolve against the folder you run it from (so a packaged "
+                        "recipe writes where you are); ${HERE} is the recipe's own folder, for its sibling files.")
     pl.add_argument("action", choices=("run",))
     pl.add_argument("file", type=Path)
     pl.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="override a recipe variable")

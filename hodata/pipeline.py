@@ -84,6 +84,7 @@ def is_done(stage: dict) -> bool:
 def run(path, overrides: dict | None = None, dry_run: bool = False, only: list[str] | None = None) -> int:
     p = load(path, overrides)
     print(f"[pipeline] {p['name']}: {len(p['stages'])} stages")
+    pending = 0
     for i, st in enumerate(p["stages"], 1):
         name = st.get("name", f"stage {i}")
         if only and name not in only:
@@ -96,6 +97,7 @@ def run(path, overrides: dict | None = None, dry_run: bool = False, only: list[s
         shown = " ".join(argv[1:] if "python" in st else ["hodata"] + argv[3:])
         print(f"[pipeline] {i}. {name}: {shown}")
         if dry_run:
+            pending += 1
             continue
         t = time.time()
         rc = subprocess.call(argv, cwd=st.get("cwd"))
@@ -103,5 +105,8 @@ def run(path, overrides: dict | None = None, dry_run: bool = False, only: list[s
             print(f"[pipeline] {i}. {name}: failed with exit code {rc}; fix it and rerun (finished stages are skipped)")
             return rc
         print(f"[pipeline] {i}. {name}: finished in {time.time() - t:.1f} s")
-    print(f"[pipeline] {p['name']}: complete")
+    if dry_run:
+        print(f"[pipeline] {p['name']}: dry run, nothing ran; {pending} stage(s) would run")
+    else:
+        print(f"[pipeline] {p['name']}: complete")
     return 0

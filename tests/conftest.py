@@ -1,3 +1,4 @@
+import os
 import shutil
 from pathlib import Path
 
@@ -20,21 +21,38 @@ def _private_cache(tmp_path_factory):
         os.environ["HODATA_REAL_MANO_DIR"] = real
 
 
+def shared_once(tmp_path_factory, name: str, build) -> Path:
+    """``build(folder)`` once per test run, even under pytest-xdist (scripts/test.sh runs two
+    workers): the first worker builds it under a lock in the folder the workers share, the others
+    wait and reuse it. Only for trees the tests never change (``dex_copy`` copies)."""
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    folder, done = shared / name, shared / f"{name}.done"
+    with FileLock(str(shared / f"{name}.lock")):
+        if not done.exists():
+            if folder.exists():  # a build that died half-way
+                shutil.rmtree(folder)
+            folder.mkdir(parents=True)
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def dex_tree(tmp_path_factory) -> Path:
     """Subject 01 with its 100 real sequences, 8 cameras, 1 frame each (800 images)."""
-    root = tmp_path_factory.mktemp("dexycb") / "DexYCB"
-    gen_dexycb.generate(root, subjects=(0,), frames_per_sequence=1, distances_mm=DISTANCES_MM,
-                        p_no_hand=0.06, p_no_object=0.06, seed=1)
-    return root
+    return shared_once(tmp_path_factory, "dexycb", lambda d: gen_dexycb.generate(
+        d / "DexYCB", subjects=(0,), frames_per_sequence=1, distances_mm=DISTANCES_MM, p_no_hand=0.06,
+        p_no_object=0.06, seed=1)) / "DexYCB"
 
 
 @pytest.fixture(scope="session")
 def meta_tree(tmp_path_factory) -> Path:
     """All 10 subjects x 100 sequences with the real frame counts; meta.yml only (no frames)."""
-    root = tmp_path_factory.mktemp("dexycb_meta") / "DexYCB"
-    gen_dexycb.generate(root, subjects=range(10), frames_per_sequence=None, meta_only=True)
-    return root
+    return shared_once(tmp_path_factory, "dexycb_meta", lambda d: gen_dexycb.generate(
+        d / "DexYCB", subjects=range(10), frames_per_sequence=None, meta_only=True)) / "DexYCB"
 
 
 @pytest.fixture()
@@ -61,5 +79,5 @@ def minus_val(dex_tree, tmp_path_factory):
     """DexYCB⁻ minus-val of the small tree, 20-sample shards (the model tests' data)."""
     from helpers import convert_dexycb
 
-    return convert_dexycb(dex_tree, "minus-val", tmp_path_factory.mktemp("model_data") / "minus-val",
-                          "--shard-size", "20")
+    return shared_once(tmp_path_factory, "model_data", lambda d: convert_dexycb(
+        dex_tree, "minus-val", d / "minus-val", "--shard-size", "20")) / "minus-val"

@@ -267,3 +267,18 @@ def test_stats_without_matplotlib_is_one_line(dex_tree, tmp_path):
             f"sys.exit(main(['stats', {str(out)!r}, '--out', {str(tmp_path / 'r')!r}]))\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "pip install 'hodata[report]'" in p.stderr
+
+
+def test_a_preset_that_selects_nothing_is_one_line_unless_allowed(dex_tree, tmp_path):
+    """The small tree has subject 1 only; s1-test takes subjects 8 and 9: no silent empty output."""
+    for extra in ((), ("--dry-run",)):
+        out = tmp_path / f"o{len(extra)}"
+        p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s1-test", "--out", out,
+                       "--no-progress", *extra)
+        assert p.returncode == 2, p.stderr
+        line = one_line_error(p)
+        assert "s1-test" in line and "lacks" in line and "subject-09" in line and "--allow-empty" in line, line
+        assert not list(out.glob("*.tar")) and not (out / "manifest.json").exists()
+    p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s1-test", "--out",
+                   tmp_path / "allowed", "--no-progress", "--allow-empty", check=0)
+    assert "0 samples" in p.stdout

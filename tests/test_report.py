@@ -128,6 +128,7 @@ def test_card_fills_the_counts_block(outputs, tmp_path):
     n = pq.read_metadata(outputs / "minus-val" / "index.parquet").num_rows
     assert f"| samples | {n:,} |" in body
     assert "(run `hodata card DIR`" not in body
+    assert n < 1000 and meta["size_categories"] == ["n<1K"]  # this output's size, not the whole dataset's
 
 
 def test_croissant_description_validates(outputs, tmp_path):

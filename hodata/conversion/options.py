@@ -28,6 +28,7 @@ class ConvertOptions:
     jpeg_quality: int = 95
     max_side: int | None = None  # downscale images whose longer side exceeds this (K follows)
     remote_out: str | None = None  # object storage URL: ``out`` is then the local staging folder
+    allow_empty: bool = False  # a preset that selects nothing is an error unless this is set
 
 
 def check(source: Source, opts: ConvertOptions) -> None:

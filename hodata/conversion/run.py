@@ -58,6 +58,17 @@ def _disk_full_message(out: Path, name: str, mine: list[int], shard: str) -> str
             "Free space and run the same command again: finished shards are kept")
 
 
+def empty_plan_message(source: Source, preset: Preset, plan) -> str:
+    """Why a preset selects nothing: what it takes, and what this tree lacks (the source's
+    warnings name missing subjects, sequences or files)."""
+    enumerated = plan.funnel[0]["count"] if plan.funnel else 0
+    why = (f"none of the {enumerated} candidates passed the filters" if enumerated
+           else "the tree holds none of the samples it takes")
+    lacks = f"; {'; '.join(source.warnings)}" if source.warnings else ""
+    return (f"{source.name} {preset.name} ({preset.description}): {why}{lacks}. Nothing was written; "
+            "--allow-empty writes an empty output anyway")
+
+
 def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
     t0 = time.time()
     out = opts.out
@@ -89,6 +100,8 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
         runner = pool.Runner(source, out, opts.workers, opts.progress)
         if plan is None:
             plan = plan_mod.build(source, preset, cands, runner)
+            if plan.table.num_rows == 0 and not opts.allow_empty:
+                raise UsageError(empty_plan_message(source, preset, plan))
             plan_mod.save(plan_dir, plan, fp)
         cands = None  # the plan table holds the candidates now; their Python lists would stay for the run
         if url:
