@@ -81,3 +81,13 @@ def minus_val(dex_tree, tmp_path_factory):
 
     return shared_once(tmp_path_factory, "model_data", lambda d: convert_dexycb(
         dex_tree, "minus-val", d / "minus-val", "--shard-size", "20")) / "minus-val"
+
+
+# The longest files first: under pytest-xdist (scripts/test.sh, whole files per worker) a long
+# file that starts last leaves the other core idle while it runs.
+LONGEST_FIRST = ("test_learnability.py", "test_model.py", "test_model_exchange.py", "test_stream.py", "test_s3.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order

@@ -5,6 +5,7 @@ import shutil
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
 from helpers import one_line_error, run_hodata
 
@@ -78,6 +79,23 @@ def test_broken_meta_yml_skips_the_sequence_with_a_reason(dex_copy, tmp_path):
                "--no-progress", check=0)
     rejects = [json.loads(line) for line in (tmp_path / "out" / "rejects.jsonl").read_text().splitlines()]
     assert len(rejects) == 1 and rejects[0]["sequence"] == SEQ and "meta.yml" in rejects[0]["reason"]
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["counts"]["written"] == 152
+
+
+@pytest.mark.parametrize("grasp", ["len", "-1"])
+def test_a_grasp_index_out_of_range_skips_the_sequence_with_a_reason(dex_copy, tmp_path, grasp):
+    """ycb_grasp_ind equal to the number of objects (one past the end) or negative: that sequence
+    is rejected with its reason, every other is converted."""
+    import yaml
+
+    meta = dex_copy / SUBJ / SEQ / "meta.yml"
+    m = yaml.safe_load(meta.read_text())
+    m["ycb_grasp_ind"] = len(m["ycb_ids"]) if grasp == "len" else -1
+    meta.write_text(yaml.safe_dump(m))
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out", tmp_path / "out",
+               "--no-progress", check=0)
+    rejects = [json.loads(line) for line in (tmp_path / "out" / "rejects.jsonl").read_text().splitlines()]
+    assert len(rejects) == 1 and rejects[0]["sequence"] == SEQ and "ycb_grasp_ind" in rejects[0]["reason"]
     assert json.loads((tmp_path / "out" / "manifest.json").read_text())["counts"]["written"] == 152
 
 

@@ -198,3 +198,12 @@ def test_the_readmes_worked_mixing_example():
     # ObMan train 141,550 with a DexYCB⁻ train of 100,000: shares 3 : 1 of 241,550 places
     assert plan.pass_counts([141_550, 100_000], weights=[3, 1]) == [181_162, 60_388]
     assert plan.pass_counts([141_550, 100_000], repeat=[1, 2]) == [141_550, 200_000]
+
+
+@pytest.mark.parametrize("n, world", [(160, 3), (7, 4), (3, 5), (10, 1)])
+def test_eval_blocks_cover_every_sample_once_for_any_world_size(n, world):
+    from hodata.stream.eval_samples import block_of
+
+    blocks = [block_of(r, world, n) for r in range(world)]
+    assert sum(blocks, []) == list(range(n))  # contiguous, in order, nothing left to no rank
+    assert max(map(len, blocks)) - min(map(len, blocks)) <= 1

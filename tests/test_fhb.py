@@ -108,6 +108,30 @@ def test_fhb_minus_keeps_exactly_the_expected_frames(tree, outs):
     assert m["filters"][-1]["params"]["contact_mm"] == 10.0 and m["filters"][-1]["count"] == m["counts"]["written"]
 
 
+def _min_joint_object_mm(tree, k):
+    """The frame's minimum joint-to-object-vertex distance (mm), from the files by hand."""
+    subj, action, seq, frame = k.split("/")
+    r = {"subject": subj, "action": action, "sequence": seq, "frame": int(frame)}
+    M = _parse_pose(tree.root, r)
+    v_cam_mm = (1000.0 * _ply_vertices(tree.root, tree.truth[k]["object"]) @ M[:3, :3].T + M[:3, 3]) @ R.T + T_MM
+    j_mm = 1000.0 * _skeleton_by_hand(tree.root, r)
+    return np.sqrt(((j_mm[:, None] - v_cam_mm[None]) ** 2).sum(-1)).min()
+
+
+def test_fhb_minus_honours_contact_mm(tree, outs, tmp_path):
+    """--contact-mm 40 keeps exactly the object frames within 40 mm (the manifest records 40), which
+    here is more than the default 10 mm keeps."""
+    out = tmp_path / "wide"
+    _convert(tree.root, "minus-train", out, "--contact-mm", "40", "--dry-run")
+    got = {_frame_key(r) for r in _index(out)}
+    expected = {k for k, t in tree.truth.items() if k.split("/")[0] in MINUS_SUBJECTS["minus-train"]
+                and t["has_pose"] and t["object"] != "milk" and _min_joint_object_mm(tree, k) <= 40.0}
+    assert got == expected
+    assert got > {_frame_key(r) for r in _index(outs / "minus-train")}  # strictly more than at 10 mm
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["filters"][-1]["params"]["contact_mm"] == 40.0
+
+
 def test_fhb_minus_uses_both_halves_and_excludes_milk(tree, outs):
     rows = _index(outs / "minus-train")
     train_half = {line.split()[0] for line in tree.train}

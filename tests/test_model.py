@@ -124,6 +124,7 @@ def test_checkpoint_resumes_to_the_identical_next_loss(minus_val, tmp_path):
         return {"name": "t", "out": str(out), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
                 "model": {"node_features": 4, "object_classes": 20},
                 "loader": {"batch_size": 4, "num_workers": workers, "crop_size": 64, "epoch_batches": 3},
+                "bn_recalibration_batches": 2,  # the statistics, not their count, are tested elsewhere
                 "stages": [{"epochs": 2, "lr": 1e-4}], "max_steps": max_steps, "checkpoint_every": 1, "log_every": 1}
 
     with pytest.warns(UserWarning):
@@ -186,6 +187,7 @@ def test_trainer_under_ddp_with_a_frozen_stage(minus_val, tmp_path):
     cfg = {"name": "ddp", "out": str(tmp_path / "run"), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
            "model": {"node_features": 4, "object_classes": 20},
            "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 64, "shuffle_buffer": 8, "epoch_batches": 2},
+           "bn_recalibration_batches": 2,  # the statistics, not their count, are tested elsewhere
            "stages": [{"epochs": 1, "lr": 1e-4}, {"epochs": 1, "lr": 1e-5, "freeze_encoders": True}]}
     torch.multiprocessing.spawn(_ddp_train, args=(2, port, cfg), nprocs=2, join=True)
     r = [json.loads((tmp_path / "run" / f"rank{k}.json").read_text()) for k in (0, 1)]

@@ -97,6 +97,7 @@ def test_frozen_stage_keeps_encoder_batchnorm_statistics(minus_val, tmp_path):
     cfg = {"name": "f", "out": str(tmp_path / "run"), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
            "model": {"node_features": 4, "object_classes": 20}, "log_every": 1,
            "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 64, "shuffle_buffer": 8, "epoch_batches": 2},
+           "bn_recalibration_batches": 2,  # the statistics, not their count, are tested elsewhere
            "stages": [{"epochs": 1, "lr": 1e-4}]}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -154,6 +155,9 @@ def test_an_oracle_scores_zero_in_the_dexycb_evaluator_with_both_hands(dex_tree,
     oracle = GroundTruthOracle(loader, mano_right.faces, icosphere(3)[1])
     scores = evaluate_network(oracle, cfg, out, tmp_path / "eval", device="cpu")
     assert scores["hand_error_mm"] == pytest.approx(0.0, abs=1e-6)
+    # the object too: root-relative predictions against root-relative points (camera-frame points
+    # would put the root's ~0.5 m in every distance)
+    assert scores["object_samples"] > 0 and scores["object_chamfer_mm2"] == pytest.approx(0.0, abs=1e-6)
     p = run_hodata("eval", "dexycb", "--results", tmp_path / "eval" / "dexycb_results.txt", "--split-dir", out,
                    "--out", tmp_path / "hpe", check=0)
     res = json.loads((tmp_path / "hpe" / "dexycb_hpe.json").read_text())
@@ -271,6 +275,7 @@ def _tiny_run(data, run, steps: int):
     cfg = {"name": "e", "out": str(run), "seed": 0, "mano_dir": "synthetic", "train": [str(data)],
            "model": {"node_features": 4, "object_classes": 20}, "max_steps": steps,
            "loader": {"batch_size": 2, "num_workers": 0, "crop_size": 32, "shuffle_buffer": 4},
+           "bn_recalibration_batches": 2,  # the statistics, not their count, are tested elsewhere
            "stages": [{"epochs": 1, "lr": 1e-4}]}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -361,3 +366,59 @@ def test_fast_attention_equals_the_dense_neighbourhood():
             gf = torch.autograd.grad((fast ** 2).sum(), [v, g.a_src])
             for a, b in zip(gd, gf):
                 assert float((a - b).abs().max()) <= 1e-9 * max(1.0, float(a.abs().max()))
+
+
+def test_reconstruction_losses_compare_root_relative_with_root_relative():
+    """By hand: targets in the camera frame with the root 0.5 m away; a prediction equal to the
+    root-relative targets costs 0, one equal to the camera-frame targets costs |root|² (mm²)."""
+    g = torch.Generator().manual_seed(0)
+    root = torch.tensor([[0.1, -0.05, 0.5]])
+    joints_rel = torch.randn(1, 21, 3, generator=g) * 0.03
+    joints_rel[:, 0] = 0
+    verts = root[:, None] + torch.randn(1, 778, 3, generator=g) * 0.04
+    points = root[:, None] + torch.randn(1, 600, 3, generator=g) * 0.05
+    one = torch.ones(1)
+    batch = {"joints3d_rel": joints_rel, "hand_verts": verts, "root3d": root, "obj_points": points,
+             "has_hand3d": one, "has_hand_verts": one, "has_root3d": one, "has_obj_points": one}
+    exact = hand_losses({"joints": joints_rel, "verts": verts - root[:, None]}, batch)
+    assert float(exact["hand_joints"]) == pytest.approx(0, abs=1e-9) and float(exact["hand_verts"]) == pytest.approx(0, abs=1e-6)
+    assert float(object_loss({"verts": points - root[:, None]}, batch)) == pytest.approx(0, abs=1e-2)  # cdist rounding
+    shifted = hand_losses({"joints": joints_rel, "verts": verts}, batch)
+    r2 = float((root * 1000).pow(2).sum())  # every vertex off by the root: |root|² in mm²
+    assert float(shifted["hand_verts"]) == pytest.approx(r2, rel=1e-5)
+
+
+def test_batchnorm_recalibration_is_the_exact_average_over_its_batches():
+    """Precise BN, by hand: after recalibration over three batches a BatchNorm layer's running
+    mean is the mean of the three batch means and its running variance the mean of the three
+    unbiased batch variances, whatever the statistics were before; a frozen encoder keeps its own."""
+    from hodata.model.train import recalibrate_batchnorm
+
+    class Tiny(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.enc = torch.nn.BatchNorm1d(3)
+            self.head = torch.nn.BatchNorm1d(3)
+
+        def encoders(self):
+            return [self.enc]
+
+        def forward(self, image):
+            x = image.flatten(1)[:, :3]
+            return self.head(self.enc(x) * 2.0 + 1.0)
+
+    g = torch.Generator().manual_seed(0)
+    batches = [{"image": torch.randn(5, 3, 1, 1, generator=g) * (k + 1) + k} for k in range(3)]
+    net = Tiny()
+    net.enc.running_mean.fill_(7.0)
+    net.head.running_mean.fill_(7.0)
+    assert recalibrate_batchnorm(net, batches, "cpu", freeze_encoders=True) == 3
+    assert torch.all(net.enc.running_mean == 7.0)  # frozen: untouched
+    feats = []
+    for b in batches:  # the head's inputs, with the encoder in eval mode (frozen) as recalibration ran it
+        x = b["image"].flatten(1)[:, :3]
+        feats.append((x - 7.0) / torch.sqrt(net.enc.running_var + net.enc.eps) * 2.0 + 1.0)
+    mean = torch.stack([f.mean(0) for f in feats]).mean(0)
+    var = torch.stack([f.var(0, unbiased=True) for f in feats]).mean(0)
+    torch.testing.assert_close(net.head.running_mean, mean, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(net.head.running_var, var, rtol=1e-5, atol=1e-6)
