@@ -78,16 +78,18 @@ class TrainStream(torch.utils.data.IterableDataset):
             out, row = self.plan.order(pass_)
             for places in plan.rank_batches(len(out), start, self.rank, self.world, self.cfg.batch_size):
                 if j % nw == wid:
-                    group = []
-                    for place in places:
-                        oi, r = int(out[place]), int(row[place])
+                    picks = [(int(out[p]), int(row[p])) for p in places]
+                    group = [None] * len(picks)
+                    # read in storage order (output, row = offset order within a shard), each
+                    # sample put back at its place: forward seeks only, kinder to a cold disk
+                    for k in sorted(range(len(picks)), key=picks.__getitem__):
+                        oi, r = picks[k]
                         reader = self.plan.readers[oi]
-                        key = reader.key(r)
                         try:
                             fields = reader.fields(r)
                         except Exception as e:  # noqa: BLE001 - counted where the batch is made
                             fields = e
-                        group.append(((pass_, int(place)), oi, key, fields))
+                        group[k] = ((pass_, int(places[k])), oi, reader.key(r), fields)
                     yield group
                 j += 1
             pass_, start = pass_ + 1, 0
