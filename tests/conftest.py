@@ -14,6 +14,16 @@ def _private_cache(tmp_path_factory):
     import os
 
     os.environ["HODATA_CACHE"] = str(tmp_path_factory.mktemp("hodata_cache"))
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # Two workers share the two cores: one compute thread each (and in their subprocesses),
+        # or torch's spinning threads fight each other for the cores.
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        try:
+            import torch
+
+            torch.set_num_threads(1)
+        except ImportError:
+            pass
     # Real MANO files (if the user has them) are only for the test that asks for them: conversions
     # in the other tests must not pick them up.
     real = os.environ.pop("HODATA_MANO_DIR", None)

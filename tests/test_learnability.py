@@ -58,6 +58,7 @@ def test_a_short_training_beats_the_mean_predictor_on_held_out_data(obman_sets, 
     cfg = yaml.safe_load(RECIPE.read_text())
     cfg.update(out=str(tmp_path / "run"), train=[str(obman_sets["train"])], max_steps=150, seed=0)
     cfg["model"] = {**cfg["model"], "exchange": "none"}  # the exchange's figures: bench_learn.py
+    # both cores: this is the suite's longest test, so (first under xdist) it ends alone
     torch.set_num_threads(2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
