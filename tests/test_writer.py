@@ -207,3 +207,29 @@ def test_a_full_disk_is_one_line_leaves_no_temp_files_and_resumes(dex_tree, tmp_
     monkeypatch.setattr(tario.ShardTarWriter, "write_sample", real)
     assert cli.main(args) == 0
     assert shard_hashes(out) == shard_hashes(ref)
+
+
+def test_temp_shards_of_dying_workers_are_swept_before_finalising(dex_tree, tmp_path, monkeypatch):
+    """A run started the instant after a SIGKILL: the killed run's workers, still dying, write temp
+    shards after the new run's first sweep. Simulated by a dead process's temp shard appearing
+    while the shards are written; the finished output must not keep it."""
+    from hodata.conversion import ConvertOptions, convert
+    from hodata.conversion import run as run_mod
+    from hodata.files import _host
+    from hodata.sources.dexycb import DexYCB
+
+    dying = subprocess.Popen([sys.executable, "-c", "pass"])
+    dying.wait()  # its pid is now one of no living process
+    out = tmp_path / "out"
+    stray = out / f".dexycb-s0-val-000001.tar.tmp-{_host()}-{dying.pid}"
+    real = run_mod.write_shard
+
+    def write_and_leave_a_stray(job):
+        result = real(job)
+        stray.write_bytes(b"half a shard")
+        return result
+
+    monkeypatch.setattr(run_mod, "write_shard", write_and_leave_a_stray)
+    convert(DexYCB(dex_tree), "s0-val", ConvertOptions(out=out, name="dexycb-s0-val", shard_size=100, workers=1,
+                                                       progress=False))
+    assert (out / "manifest.json").is_file() and not stray.exists()
