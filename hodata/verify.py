@@ -270,6 +270,10 @@ def verify(out, decode_images: bool = True, workers: int = 1, progress: bool = F
     out = remote.local_path(out)
     if not out.is_dir():
         raise UsageError(f"{out}: not a directory")
+    if not (out / MANIFEST).exists() and not any(out.glob("*.tar")) and not (out / PLAN_DIR).is_dir():
+        # a wrong path, not a damaged output: exit 2 like every other bad argument
+        raise UsageError(f"{out}: not a hodata output (no {MANIFEST}, no shards); give the folder `hodata convert "
+                         "--out` wrote")
     return _verify(out, decode_images, workers, progress, None)
 
 

@@ -54,7 +54,11 @@ def test_missing_shard_and_not_an_output(out, tmp_path):
     p = run_hodata("verify", out, check=1)
     assert "dexycb-s0-val-000000.tar: missing" in p.stdout
     (tmp_path / "empty").mkdir()
-    p = run_hodata("verify", tmp_path / "empty", check=1)
+    p = run_hodata("verify", tmp_path / "empty", check=2)  # a wrong path: a usage error
+    assert "not a hodata output" in one_line_error(p)
+    (tmp_path / "half").mkdir()  # shards but no manifest: an incomplete conversion, a problem found
+    (tmp_path / "half" / "x-000000.tar").write_bytes(b"")
+    p = run_hodata("verify", tmp_path / "half", check=1)
     assert "manifest.json: missing" in p.stdout
     p = run_hodata("verify", tmp_path / "nothing", check=2)
     assert "not a directory" in one_line_error(p)
