@@ -184,15 +184,21 @@ def sample_offsets(path: Path) -> dict[str, dict[str, tuple[int, int]]]:
 
 
 def read_members(path: Path, members: dict[str, tuple[int, int]]) -> dict[str, bytes]:
-    """{field: bytes} of one sample from its ``sample_offsets`` entry."""
-    out = {}
+    """{field: bytes} of one sample from its ``sample_offsets`` entry. A sample's members lie
+    together in its shard (headers between them), so the whole span is read at once and sliced:
+    one read a sample instead of one per member (the by-offset reads of epoch sampling)."""
+    if not members:
+        return {}
+    lo = min(off for off, _ in members.values())
+    hi = max(off + size for off, size in members.values())
     with open(path, "rb") as f:
-        for field, (off, size) in members.items():
-            f.seek(off)
-            data = f.read(size)
-            if len(data) < size:
-                raise TarFormatError(f"{path}: member {field} truncated")
-            out[field] = data
+        f.seek(lo)
+        span = f.read(hi - lo)
+    out = {}
+    for field, (off, size) in members.items():
+        if off + size - lo > len(span):
+            raise TarFormatError(f"{path}: member {field} truncated")
+        out[field] = span[off - lo:off - lo + size]
     return out
 
 
