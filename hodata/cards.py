@@ -85,7 +85,8 @@ def counts_block(stats: dict) -> str:
              "| | |", "|---|---|", f"| samples | {s['samples']:,} |",
              f"| official size | {s['official_size']:,} |" if s["official_size"] else "| official size | – |",
              f"| rejected at conversion | {s['counts_summary'].get('rejected', 0):,} |",
-             f"| shards | {s['shards']['count']} ({s['shards']['total_bytes'] / 1e6:.1f} MB) |",
+             f"| shards | {s['shards']['count']} ({s['shards']['total_bytes'] / 1e6:.1f} MB)"
+             + (f": `{s['shards']['pattern']}`" if s["shards"].get("pattern") else "") + " |",
              f"| size category | {_size_category(s['samples'])} |",
              "| filter funnel | " + " → ".join(f"{f['stage']} {f['count']:,}" for f in s["funnel"]) + " |"]
     for flag, rate in s["flags"].items():

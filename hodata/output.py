@@ -60,6 +60,16 @@ def shard_name(name: str, i: int) -> str:
     return f"{check_name(name)}-{i:06d}.tar"
 
 
+def shard_pattern(name: str, n: int) -> str | None:
+    """The brace pattern of an output's ``n`` shards, as webdataset and wids take it
+    (``name-{000000..000007}.tar``); the one name for one shard, None for none."""
+    if n <= 0:
+        return None
+    if n == 1:
+        return shard_name(name, 0)
+    return f"{check_name(name)}-{{{0:06d}..{n - 1:06d}}}.tar"
+
+
 def stats_name(name: str, i: int) -> str:
     return f"{check_name(name)}-{i:06d}_stats.json"
 

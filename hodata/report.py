@@ -156,7 +156,7 @@ def output_stats(out: Path) -> dict:
         "wrist_uv": {"grid": grid.astype(int).tolist(), "n": int(len(u)),
                      "outside": int((~((u >= 0) & (u <= 1) & (v >= 0) & (v <= 1))).sum())},
         "contact_mm": contact[0] if contact else None,
-        "shards": {"count": len(shards), "samples": [s["samples"] for s in shards],
+        "shards": {"count": len(shards), "pattern": manifest.get("shard_pattern"), "samples": [s["samples"] for s in shards],
                    "bytes": [s["bytes"] for s in shards], "total_bytes": total_bytes,
                    "bytes_per_sample": (total_bytes / n) if n else None},
     }

@@ -129,6 +129,16 @@ def test_card_fills_the_counts_block(outputs, tmp_path):
     assert f"| samples | {n:,} |" in body
     assert "(run `hodata card DIR`" not in body
     assert n < 1000 and meta["size_categories"] == ["n<1K"]  # this output's size, not the whole dataset's
+    shards = sorted(p.name for p in (outputs / "minus-val").glob("*.tar"))
+    pattern = json.loads((outputs / "minus-val" / "manifest.json").read_text())["shard_pattern"]
+    # the brace pattern, expanded by hand, names exactly the shards; the card shows it
+    stem, rng = pattern[:-len(".tar")].split("{") if "{" in pattern else (pattern[:-4], None)
+    if rng:
+        lo, hi = rng.rstrip("}").split("..")
+        assert [f"{stem}{i:06d}.tar" for i in range(int(lo), int(hi) + 1)] == shards
+    else:
+        assert [pattern] == shards
+    assert f"`{pattern}`" in body
 
 
 def test_croissant_description_validates(outputs, tmp_path):
@@ -149,3 +159,10 @@ def test_croissant_description_validates(outputs, tmp_path):
     assert doc["dateModified"] == datetime.datetime.fromtimestamp(stamp, datetime.timezone.utc).date().isoformat()
     ds = mlc.Dataset(jsonld=str(tmp_path / "croissant.json"))  # raises ValidationError when invalid
     assert ds.metadata.name == doc["name"]
+
+
+def test_shard_pattern_by_hand():
+    from hodata.output import shard_pattern
+
+    assert shard_pattern("dexycb-s0-val", 8) == "dexycb-s0-val-{000000..000007}.tar"
+    assert shard_pattern("x", 1) == "x-000000.tar" and shard_pattern("x", 0) is None

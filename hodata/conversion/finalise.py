@@ -16,7 +16,7 @@ from hodata.conversion.options import ConvertOptions, image_options
 from hodata.conversion.plan import Plan, json_bytes, write_parquet
 from hodata.files import atomic_write_bytes, sha256_file, temp_path
 from hodata.output import (CARD, CHECKSUMMED_FILES, FILE_DIGESTS, INDEX, MANIFEST, MANIFEST_DIGEST, OBJECTS,
-                           OBJECTS_INFO, REJECTS, SHARDINDEX, manifest_digest, shard_name, stats_name)
+                           OBJECTS_INFO, REJECTS, SHARDINDEX, manifest_digest, shard_name, shard_pattern, stats_name)
 from hodata.sources.base import Preset, Source
 
 
@@ -109,7 +109,8 @@ def finalise(out: Path, source: Source, preset: Preset, opts: ConvertOptions, pl
         "objects": {"file": OBJECTS, "count": len(tinfo.get("objects", {})),
                     "sha256": sha256_file(out / OBJECTS) if (out / OBJECTS).exists() else None,
                     "surface_points": tinfo.get("surface_points"), "failed": tinfo.get("failed", {})},
-        "shard_size": opts.shard_size, "num_shards": len(shards), "shards": shards,
+        "shard_size": opts.shard_size, "num_shards": len(shards), "shard_pattern": shard_pattern(opts.name, len(shards)),
+        "shards": shards,
         **source.manifest_extra(preset),
     }
     manifest[FILE_DIGESTS] = {n: sha256_file(out / n) for n in CHECKSUMMED_FILES if (out / n).is_file()}
@@ -144,6 +145,8 @@ def summary(out: Path, source: Source, preset: Preset, plan: Plan, n_shards: int
     else:
         line = (f"{name}: {c['written']} samples in {m['num_shards']} shards, {c['rejected']} rejected, "
                 f"{filtered} filtered out -> {where} ({dt:.1f} s)")
+        if m.get("shard_pattern"):
+            line += f"; shards {m['shard_pattern']}"
     official = m.get("official_size")
     if official:
         n = c["after_filters"] if dry_run else c["written"]
