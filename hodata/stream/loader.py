@@ -91,6 +91,7 @@ class StreamLoader:
                 self.in_epoch = cfg.start_step % cfg.epoch_batches if cfg.epoch_batches else 0
             self.dataset.start = start
             self.pass_, self.place = start
+            self.epoch_batches = cfg.epoch_batches  # None: an epoch is the rest of the pass
         else:
             if state is not None:
                 self.step = int(state["step"])
@@ -114,10 +115,8 @@ class StreamLoader:
     def __len__(self):
         if self.cfg.mode == "eval":
             return len(self._loader)
-        if self.cfg.sampling == "replacement":
+        if self.epoch_batches:
             return self.epoch_batches - self.in_epoch
-        if self.cfg.epoch_batches:
-            return self.cfg.epoch_batches - self.in_epoch
         return plan.batches_in_pass(self.pass_size, self.place, self.world, self.cfg.batch_size)
 
     def state_dict(self) -> dict:
@@ -142,10 +141,9 @@ class StreamLoader:
             self.place += self.world * self.cfg.batch_size
             if plan.batches_in_pass(self.pass_size, self.place, self.world, self.cfg.batch_size) == 0:
                 self.pass_, self.place = self.pass_ + 1, 0
-                if not self.cfg.epoch_batches:
+                if not self.epoch_batches:
                     self.in_epoch = 0
-        if self.cfg.epoch_batches and self.in_epoch >= self.cfg.epoch_batches or (
-                self.cfg.sampling == "replacement" and self.in_epoch >= self.epoch_batches):
+        if self.epoch_batches and self.in_epoch >= self.epoch_batches:
             self.in_epoch = 0
 
     def __iter__(self):
