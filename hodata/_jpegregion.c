@@ -11,6 +11,11 @@
  * ValueError; warnings (corrupt entropy data that libjpeg recovers from) are ignored, as OpenCV
  * ignores them. The image's declared size is checked against the caller's before any buffer is
  * sized by it, so a hostile header cannot make this allocate more than the caller expects.
+ *
+ * Memory: libjpeg's own working memory (for a progressive JPEG, the whole image's DCT
+ * coefficients: 2 bytes a pixel a component) is capped by max_memory_to_use, which
+ * set_memory_limit() sets for every later call. libjpeg-turbo's memory manager has no backing
+ * store, so a decode that would need more fails with an error instead of allocating it.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -33,6 +38,9 @@ static void region_error_exit(j_common_ptr cinfo)
     (*cinfo->err->format_message)(cinfo, err->message);
     longjmp(err->jump, 1);
 }
+
+/* Bytes of working memory libjpeg may use per decode (0: no cap); see set_memory_limit. */
+static long memory_limit = 0;
 
 static void region_ignore_warning(j_common_ptr cinfo, int level)
 {
@@ -85,6 +93,7 @@ static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
     }
     jpeg_create_decompress(&cinfo);
     created = 1;
+    cinfo.mem->max_memory_to_use = memory_limit;
     jpeg_mem_src(&cinfo, (const unsigned char *)data.buf, (unsigned long)data.len);
     jpeg_read_header(&cinfo, TRUE);
     if ((int)cinfo.image_width != width || (int)cinfo.image_height != height) {
@@ -185,6 +194,7 @@ static PyObject *check_jpeg(PyObject *self, PyObject *args)
     }
     jpeg_create_decompress(&cinfo);
     created = 1;
+    cinfo.mem->max_memory_to_use = memory_limit;
     jpeg_mem_src(&cinfo, (const unsigned char *)data.buf, (unsigned long)data.len);
     jpeg_read_header(&cinfo, TRUE);
     width = cinfo.image_width;
@@ -202,7 +212,26 @@ static PyObject *check_jpeg(PyObject *self, PyObject *args)
     return Py_BuildValue("IIO", width, height, multiple_scans ? Py_True : Py_False);
 }
 
+/* set_memory_limit(nbytes) -> previous limit: the cap on libjpeg's working memory per decode. */
+static PyObject *set_memory_limit(PyObject *self, PyObject *args)
+{
+    (void)self;
+    long limit = 0;
+    if (!PyArg_ParseTuple(args, "l", &limit))
+        return NULL;
+    if (limit < 0) {
+        PyErr_SetString(PyExc_ValueError, "memory limit must be >= 0 (0: no cap)");
+        return NULL;
+    }
+    long previous = memory_limit;
+    memory_limit = limit;
+    return PyLong_FromLong(previous);
+}
+
 static PyMethodDef methods[] = {
+    {"set_memory_limit", set_memory_limit, METH_VARARGS,
+     "set_memory_limit(nbytes) -> previous\n\nCap libjpeg's working memory in every later decode at nbytes\n"
+     "(0: no cap); a JPEG that needs more fails to decode with libjpeg's message."},
     {"check_jpeg", check_jpeg, METH_VARARGS,
      "check_jpeg(data) -> (width, height, multiple_scans)\n\nlibjpeg's validation of everything before a\n"
      "single-scan JPEG's entropy-coded data (a multi-scan one: its header only, and multiple_scans is\n"

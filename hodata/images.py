@@ -151,6 +151,14 @@ except ImportError:  # pragma: no cover - depends on the build
 
 REGION_DECODE = _jpegregion is not None
 
+# libjpeg's working memory per region decode: a progressive JPEG holds the whole image's DCT
+# coefficients (2 bytes a pixel a component, 6 at 4:4:4) before the first row comes out, so the
+# cap is 8 bytes a pixel of the budget plus 16 MB for tables and row buffers (528 MB at the
+# default budget). A decode that would need more fails inside libjpeg (it has no backing store).
+JPEG_MEMORY_LIMIT = 8 * MAX_IMAGE_PIXELS + (16 << 20)
+if _jpegregion is not None:
+    _jpegregion.set_memory_limit(JPEG_MEMORY_LIMIT)
+
 
 def check_decodes(data: bytes) -> None:
     """SampleError unless the bytes decode.

@@ -247,6 +247,49 @@ def test_decoding_a_huge_declared_image_is_refused_within_bounds(tmp_path):
     assert p.returncode == 0 and p.stdout.count("refused:") == 2, (p.stdout, p.stderr)
 
 
+def test_libjpeg_working_memory_is_capped_in_the_region_decoder(tmp_path):
+    """A progressive JPEG buffers the whole image's DCT coefficients (6 bytes a pixel at 4:4:4)
+    before its first row: the region decoder caps libjpeg's working memory at 8 bytes a pixel of
+    the budget + 16 MB, so such a file within the budget decodes, and the same file under a cap
+    below its coefficients (set here directly) fails inside libjpeg instead of allocating them."""
+    import cv2
+
+    from hodata import images
+
+    if not images.REGION_DECODE:
+        pytest.skip("region decoder not built")
+    from hodata import _jpegregion
+
+    img = np.random.default_rng(0).integers(0, 256, (1500, 2000, 3), np.uint8)
+    prog = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                      cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])[1].tobytes()
+    base = cv2.imencode(".jpg", img)[1].tobytes()
+    assert images.JPEG_MEMORY_LIMIT == 8 * images.MAX_IMAGE_PIXELS + (16 << 20)
+    full = images.decode(prog)
+    out, x, y = images.decode_region(prog, (100, 200, 300, 260), (2000, 1500))
+    assert (x, y) == (96, 200) and np.array_equal(out[:, 8:-8], full[200:260, 104:x + out.shape[1] - 8])
+    coefficients = 1500 * 2000 * 3 * 2  # 18 MB
+    previous = _jpegregion.set_memory_limit(coefficients // 2)
+    try:
+        with pytest.raises(ValueError, match="Backing store"):
+            _jpegregion.decode_region(prog, 100, 200, 300, 260, 2000, 1500)
+        _jpegregion.decode_region(base, 100, 200, 300, 260, 2000, 1500)  # one scan: rows stream out
+    finally:
+        _jpegregion.set_memory_limit(previous)
+    # at the smallest budget that admits the image, the derived cap still lets it decode
+    code = textwrap.dedent(f"""
+        import sys
+        from hodata import images
+        data = open({str(tmp_path / "p.jpg")!r}, "rb").read()
+        r = images._jpegregion.decode_region(data, 100, 200, 300, 260, 2000, 1500)
+        print(images.JPEG_MEMORY_LIMIT, r[1:])
+    """)
+    (tmp_path / "p.jpg").write_bytes(prog)
+    env = {**__import__("os").environ, "HODATA_MAX_IMAGE_PIXELS": str(1500 * 2000)}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert p.returncode == 0 and p.stdout.split()[0] == str(8 * 3_000_000 + (16 << 20)), (p.stdout, p.stderr)
+
+
 # --- manifests that point outside the output -----------------------------------------------------
 @pytest.mark.parametrize("edit, words", [
     (lambda m: m["shards"].__setitem__(0, 1), "shards[0]"),
