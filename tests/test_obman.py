@@ -224,3 +224,19 @@ def test_bad_roots_exit_2(tree, tmp_path):
     p = run_hodata("convert", "--dataset", "obman", "--root", tree.root, "--split", "train", "--out", tmp_path / "o3",
                    check=2)
     assert "--shapenet-root" in one_line_error(p)
+
+
+def test_a_rerun_says_it_resumed_the_earlier_plan_and_overwrite_replans(tmp_path):
+    """A finished output rerun on a tree that has since grown keeps its plan (so a resumed run
+    writes the same bytes) and says so in its summary line; --overwrite lists the tree again."""
+    g = gen_obman.generate(tmp_path / "obman", tmp_path / "sn", {"train": 4, "val": 1, "test": 1}, seed=2)
+    out = tmp_path / "out"
+    first = _convert(g, "train", out).stdout
+    assert "resumed the plan" not in first
+    more = gen_obman.generate(tmp_path / "obman", tmp_path / "sn", {"train": 9, "val": 1, "test": 1}, seed=3)
+    n_meta = len(list((tmp_path / "obman" / "train" / "meta").glob("*.pkl")))
+    assert n_meta > 4 and len(more.ids["train"]) == 9
+    again = _convert(g, "train", out).stdout
+    assert "train: 4 samples" in again and "resumed the plan of 0 shard(s) to go of 1" in again, again
+    fresh = _convert(g, "train", out, "--overwrite").stdout
+    assert f"train: {n_meta} samples" in fresh and "resumed the plan" not in fresh, fresh

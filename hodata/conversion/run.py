@@ -90,6 +90,7 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
     try:
         # The object table covers every object the candidates reference (filters need it too).
         plan = plan_mod.load(plan_dir) if (plan_dir / PLAN_META).exists() else None
+        resumed = plan is not None  # the plan of an earlier run: the tree is not enumerated again
         cands = source.enumerate(preset) if plan is None else None
         cache_hits = None
         if not (out / OBJECTS).exists() or cands is not None:
@@ -160,8 +161,13 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
         finalise.finalise(out, source, preset, opts, plan, n_shards, dry_run=False)
         if url:
             remote_out.upload_final(out, url)
-        return {**finalise.summary(out, source, preset, plan, n_shards, t0, dry_run=False, shown=url),
-                "timings": timings}
+        result = finalise.summary(out, source, preset, plan, n_shards, t0, dry_run=False, shown=url)
+        if resumed:
+            # Said, because a tree that changed since (samples added or removed) goes unnoticed:
+            # the plan is what makes a resumed run write the same bytes.
+            result["line"] += (f"; resumed the plan of {len(todo)} shard(s) to go of {n_shards}, made by an earlier "
+                               "run (the tree was not listed again: --overwrite plans afresh)")
+        return {**result, "timings": timings}
     finally:
         if runner is not None:
             runner.terminate()
