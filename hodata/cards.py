@@ -143,3 +143,28 @@ def is_hodata_card(path: Path) -> bool:
         return BEGIN in path.read_text()
     except (OSError, UnicodeDecodeError):
         return False
+
+
+# Where the placeholder card's configuration points: a folder that never exists, so
+# ``datasets.load_dataset(OUT)`` on an output still being written (or killed) fails instead of
+# taking the shards written so far, or the ``*_stats.json`` files, for the dataset.
+IN_PROGRESS_PATTERN = "conversion-in-progress--rerun-hodata-convert-to-finish/*.tar"
+
+
+def write_in_progress_card(out_dir) -> None:
+    """The card an unfinished output carries (README.md, unless the folder holds a README of the
+    user's own): its Hugging Face configuration matches no file, and its text says why. The full
+    card replaces it when the conversion finishes."""
+    from hodata.output import CARD
+
+    path = Path(out_dir) / CARD
+    if path.exists() and not is_hodata_card(path):
+        return
+    text = ("---\nconfigs:\n- config_name: default\n  data_files:\n  - split: train\n"
+            f"    path: \"{IN_PROGRESS_PATTERN}\"\n---\n\n"
+            "# Conversion in progress\n\n"
+            f"{BEGIN}\nThis hodata output is not finished: a conversion is writing it, or was stopped. Its "
+            "shards are not yet a dataset (no index, no manifest). Rerun the same `hodata convert` command "
+            "to finish it; this card is then replaced by the dataset's own.\n{END}\n")
+    path.write_text(text)
+

@@ -108,4 +108,7 @@ def total_loss(out: dict, batch: dict, cfg) -> tuple[torch.Tensor, dict]:
         total = rec + weight * asso
     else:
         total = rec
+    # the reconstruction terms alone, in mm²: what a progress line shows (the balanced weight of
+    # L_asso can reach 1e6, so the weighted sum says little about how the fit goes)
+    stats["reconstruction"] = rec.detach()
     return total, {**{k: v.detach() for k, v in terms.items()}, **stats}

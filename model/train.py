@@ -296,8 +296,18 @@ def evaluate(net, loader, device, max_batches: int | None = None, contact: bool 
     return score(predict(net, loader, device, max_batches, contact=contact, autocast_dtype=autocast_dtype))
 
 
-LOSS_UNITS = {"loss": "weighted sum", "hand_joints": "mm²", "hand_verts": "mm²", "object": "mm² (Chamfer)",
+LOSS_UNITS = {"loss": "weighted sum", "reconstruction": "mm², hand + object", "hand_joints": "mm²", "hand_verts": "mm²", "object": "mm² (Chamfer)",
               "asso": "unitless, before its weight"}
+
+
+def _progress_terms(row: dict) -> str:
+    """The terms a progress line shows: the reconstruction loss in mm² (hand and object apart)
+    and L_asso unweighted — not the weighted sum, which the balanced L_asso weight dominates."""
+    hand = row.get("hand_joints", 0.0) + row.get("hand_verts", 0.0)
+    text = f"loss {row.get('reconstruction', row['loss']):.1f} mm² (hand {hand:.1f}, object {row.get('object', 0.0):.1f})"
+    if "asso" in row:
+        text += f", L_asso {row['asso']:.3f}"
+    return text
 
 
 def _plot(log_rows: list[dict], eval_rows: list[dict], path: Path) -> None:
@@ -457,10 +467,11 @@ def train(cfg: dict, progress: bool = True) -> dict:
                     if rank == 0:
                         with open(out / "log.jsonl", "a") as f:
                             f.write(json.dumps(row) + "\n")
-                        it.set_postfix(loss=f"{row['loss']:.1f}")
+                        shown = _progress_terms(row)
+                        it.set_postfix_str(shown)
                         if not progress:  # no bar: a plain line per logged step, so a run is never silent
                             print(f"{cfg.get('name', 'train')}: step {state['step']} (stage {si}, epoch {epoch}) "
-                                  f"loss {row['loss']:.1f}, {row['samples_per_s']:.1f} samples/s", flush=True)
+                                  f"{shown}, {row['samples_per_s']:.1f} samples/s", flush=True)
                 state["loader"] = loader.state_dict()
                 every = int(cfg.get("checkpoint_every", 0) or 0)
                 if rank == 0 and every and state["step"] % every == 0:

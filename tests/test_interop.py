@@ -86,3 +86,22 @@ def test_index_tables_of_two_datasets_combine_with_nulls_for_missing_values(two_
     has = both.column("has_hand3d").to_pylist()
     wz = both.column("wrist_z").to_pylist()
     assert all((z is None) == (not h) for z, h in zip(wz, has) if not h) and all(z is not None for z, h in zip(wz, has) if h)
+
+
+def test_an_unfinished_output_cannot_be_loaded_by_mistake(dex_tree, monkeypatch, tmp_path):
+    """Half a conversion (one partition of two: shards and stats files on disk, no index or
+    manifest) is refused by ``load_dataset`` instead of loading the stats files or the shards so
+    far; the other partition finishes it and the same call gives every sample."""
+    datasets = _hf(monkeypatch, tmp_path)
+    out = tmp_path / "half"
+    args = ("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s0-val", "--out", out,
+            "--shard-size", "30", "--no-progress")
+    run_hodata(*args, "--partition", "0/2", check=0)
+    assert list(out.glob("*_stats.json")) and list(out.glob("*.tar")) and not (out / "index.parquet").exists()
+    assert "Conversion in progress" in (out / "README.md").read_text()
+    with pytest.raises(Exception, match="data files"):
+        datasets.load_dataset(str(out), split="train")
+    run_hodata(*args, "--partition", "1/2", check=0)
+    keys = pq.read_table(out / "index.parquet", columns=["key"]).column("key").to_pylist()
+    ds = datasets.load_dataset(str(out), split="validation")
+    assert sorted(ds["__key__"]) == sorted(keys) and len(keys) > 30

@@ -9,13 +9,13 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
-from hodata import objects as objects_mod
+from hodata import cards, objects as objects_mod
 from hodata.conversion import finalise, options, ownership, plan as plan_mod, pool
 from hodata.conversion.options import ConvertOptions
 from hodata.conversion.shards import DISK_FULL_ERRNOS, DiskFull, ShardJob, StrictStop, write_shard
 from hodata.errors import UsageError
 from hodata.files import remove_stale_temp_files
-from hodata.output import OBJECTS, OBJECTS_INFO, PLAN_DIR, PLAN_META, stats_name
+from hodata.output import MANIFEST, OBJECTS, OBJECTS_INFO, PLAN_DIR, PLAN_META, stats_name
 from hodata.sources.base import Preset, Source
 
 
@@ -113,6 +113,10 @@ def _convert(source: Source, preset: Preset, opts: ConvertOptions) -> dict:
             raise StrictStop(f"{r.get('key') or r.get('sequence') or r}: {r.get('reason')}")
         n_rows = plan.table.num_rows
         n_shards = math.ceil(n_rows / opts.shard_size)
+        if not opts.dry_run and not (out / MANIFEST).exists():
+            # Before any shard: a half-written output is not loadable by mistake (datasets'
+            # default file patterns would take the stats files or the shards so far)
+            cards.write_in_progress_card(out)
         if opts.dry_run:
             finalise.finalise(out, source, preset, opts, plan, n_shards, dry_run=True)
             if url:
