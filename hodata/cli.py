@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 from pathlib import Path
 
 from hodata import __version__
@@ -16,7 +17,24 @@ from hodata.errors import UsageError
 from hodata.remote import location
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions and epilogs as written (examples keep their lines), and every option's
+    default appended to its help unless the help already names it or there is none to name."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if ("default" in text or d is None or d is False or d == [] or d is argparse.SUPPRESS
+                or not (action.option_strings or action.nargs in ("?", "*"))):
+            return text
+        return text + " (default: %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2 (argparse prints usage + message by default)
         if message.startswith("unrecognized arguments:"):
             import difflib
@@ -187,6 +205,10 @@ def cmd_eval(args) -> int:
 def cmd_stats(args) -> int:
     from hodata.report import build_report
 
+    if args.out is None:
+        if not isinstance(args.dirs[0], Path):
+            raise UsageError("stats: --out is required when the first output is a URL")
+        args.out = args.dirs[0] / "report"
     doc = build_report(args.dirs, args.out)
     for o in doc["outputs"]:
         print(f"{o['label']}: {o['samples']} samples, {o['shards']['count']} shards")
@@ -234,32 +256,57 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hodata", description="Hand-object datasets as sharded WebDataset outputs")
     p.add_argument("--version", action="version", version=f"hodata {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    c = sub.add_parser("convert", help="convert a dataset preset into shards")
+    c = sub.add_parser("convert", help="convert a dataset preset into shards",
+                       description="Convert one preset (official split or filtered subset) of a dataset tree into "
+                       "WebDataset shards with index.parquet, manifest.json and a data card. Rerunning the same "
+                       "command resumes a stopped conversion to the same bytes.",
+                       epilog="examples:\n"
+                       "  hodata generate dexycb --out /tmp/src          # a small tree in DexYCB's layout\n"
+                       "  hodata convert --dataset dexycb --root /tmp/src/DexYCB --split s0-train --out /tmp/s0-train\n"
+                       "  hodata convert --dataset dexycb --root DexYCB --split minus-train --out out/ --dry-run\n"
+                       "  hodata convert --dataset obman --root obman --shapenet-root ShapeNetCore.v2 --split train "
+                       "--out s3://bucket/obman-train\n"
+                       "presets of every dataset: hodata presets")
     _add_convert_args(c)
     c.set_defaults(func=cmd_convert)
-    v = sub.add_parser("verify", help="check every shard of an output against its manifest and the schema")
-    v.add_argument("dir", type=location)
+    v = sub.add_parser("verify", help="check every shard of an output against its manifest and the schema",
+                       epilog="examples:\n  hodata verify /tmp/s0-train\n  hodata verify s3://bucket/obman-train "
+                       "--workers 4 --no-decode\nexit 0: every check passed; 1: problems found (listed); 2: not an output")
+    v.add_argument("dir", type=location, help="a hodata output: a folder or an object-storage URL")
     v.add_argument("--no-decode", action="store_true", help="skip decoding the images (checksums and arrays only)")
     v.add_argument("--workers", type=int, default=1, help="check shards in N processes")
     v.add_argument("--no-progress", action="store_true", help="no progress bar")
     v.set_defaults(func=cmd_verify)
     pr = sub.add_parser("presets", help="list the presets of every dataset with their official sizes")
-    pr.add_argument("--dataset")
+    pr.add_argument("--dataset", help="only this dataset's presets")
     pr.add_argument("--names", action="store_true", help="only the preset names, one per line (for scripts)")
     pr.set_defaults(func=cmd_presets)
-    g = sub.add_parser("generate", help="write a small synthetic tree in a dataset's real layout")
-    g.add_argument("dataset")
-    g.add_argument("--out", required=True, type=Path)
+    from hodata.synthetic import GENERATORS, WRITES
+
+    g = sub.add_parser("generate", help="write a small synthetic tree in a dataset's real layout",
+                       description="Write a small synthetic tree in a dataset's real on-disk layout (real folder, "
+                       "file and key names, small real images; no real data), to try hodata before downloading "
+                       "anything. What each writes:\n" + "\n".join(
+                           textwrap.fill(f"{name}: {WRITES[name]}", 96, initial_indent="  ", subsequent_indent="    ")
+                           for name in GENERATORS),
+                       epilog="examples:\n  hodata generate dexycb --out /tmp/src --frames 2\n"
+                       "  hodata generate obman --out /tmp/src     # then: hodata convert --dataset obman "
+                       "--root /tmp/src/obman --shapenet-root /tmp/src/ShapeNetCore.v2 --split train --out ...")
+    g.add_argument("dataset", metavar="{" + ",".join(GENERATORS) + "}", help="which layout to write")
+    g.add_argument("--out", required=True, type=Path, help="folder the tree is written in")
     g.add_argument("--subjects", type=int, nargs="+", default=[0], help="dexycb: subject indices 0-9")
     g.add_argument("--frames", type=int, default=1, help="frames per sequence (dexycb: 0 = the real counts)")
     g.add_argument("--meta-only", action="store_true", help="dexycb: no frame files (enough for --dry-run)")
     g.add_argument("--version", choices=("v2", "v3"), default="v2", help="ho3d: the release to imitate")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0, help="random seed of the generated values")
     g.set_defaults(func=cmd_generate)
-    e = sub.add_parser("eval", help="official benchmark metrics: ho3d (challenge) or dexycb (hand pose)")
+    e = sub.add_parser("eval", help="official benchmark metrics: ho3d (challenge) or dexycb (hand pose)",
+                       epilog="examples:\n  hodata eval ho3d --pred pred.json --gt-xyz evaluation_xyz.json "
+                       "--gt-verts evaluation_verts.json --out scores/\n"
+                       "  hodata eval dexycb --results results.txt --split-dir /tmp/s0-test --out scores/")
     from hodata.protocols import PROTOCOLS
 
-    e.add_argument("benchmark", choices=sorted(PROTOCOLS))
+    e.add_argument("benchmark", choices=sorted(PROTOCOLS), help="which benchmark's protocol")
     e.add_argument("--pred", type=Path, help="ho3d: pred.json ([xyz_list, verts_list], OpenGL, HO-3D order, m)")
     e.add_argument("--gt-xyz", type=Path, help="ho3d: evaluation_xyz.json")
     e.add_argument("--gt-verts", type=Path, help="ho3d: evaluation_verts.json")
@@ -270,36 +317,44 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--split-dir", type=location, help="dexycb: the converted output of the evaluated split (s0-test, ...)")
     e.add_argument("--out", type=Path, help="folder for scores.txt / scores.json (ho3d) or dexycb_hpe.json")
     e.set_defaults(func=cmd_eval)
-    st = sub.add_parser("stats", help="statistics report (HTML, PNG plots, stats.json) of one or more outputs")
-    st.add_argument("dirs", nargs="+", type=location)
-    st.add_argument("--out", required=True, type=Path, help="report folder")
+    st = sub.add_parser("stats", help="statistics report (HTML, PNG plots, stats.json) of one or more outputs",
+                        epilog="examples:\n  hodata stats /tmp/s0-train                 # -> /tmp/s0-train/report/\n"
+                        "  hodata stats out/s0-train out/s0-test --out reports/s0")
+    st.add_argument("dirs", nargs="+", type=location, help="one or more hodata outputs (compared side by side)")
+    st.add_argument("--out", type=Path, default=None,
+                    help="report folder (default: the first output's report/ folder; required for a URL)")
     st.set_defaults(func=cmd_stats)
-    ins = sub.add_parser("inspect", help="draw a sample with its projected joints, object points and crop box")
-    ins.add_argument("dir", type=location)
-    ins.add_argument("--key")
-    ins.add_argument("--index", type=int)
+    ins = sub.add_parser("inspect", help="draw a sample with its projected joints, object points and crop box",
+                         epilog="examples:\n  hodata inspect /tmp/s0-train --index 0 --out sample.png\n"
+                         "  hodata inspect /tmp/s0-train --grid 16 --out grid.png")
+    ins.add_argument("dir", type=location, help="a hodata output")
+    ins.add_argument("--key", help="the sample's key (index.parquet's key column)")
+    ins.add_argument("--index", type=int, help="the sample's row in index.parquet")
     ins.add_argument("--grid", type=int, help="a grid of N random samples")
-    ins.add_argument("--seed", type=int, default=0)
+    ins.add_argument("--seed", type=int, default=0, help="which random samples --grid draws")
     ins.add_argument("--out", required=True, type=Path, help="picture file (.png)")
     ins.set_defaults(func=cmd_inspect)
     cd = sub.add_parser("card", help="write the dataset card with this output's generated counts block")
-    cd.add_argument("dir", type=location)
+    cd.add_argument("dir", type=location, help="a hodata output")
     cd.add_argument("--template", type=Path, help="card template (default: data_cards/<dataset>.md)")
     cd.add_argument("--out", type=Path, help="destination (default: DIR/README.md)")
     cd.set_defaults(func=cmd_card)
     pl = sub.add_parser("pipeline", help="run a recipe of stages (convert, verify, stats, train, evaluate)",
                         description="Run a recipe's stages in order, skipping those whose done_when files exist. "
                         "Relative paths in a recipe resolve against the folder you run it from (so a packaged "
-                        "recipe writes where you are); ${HERE} is the recipe's own folder, for its sibling files.")
-    pl.add_argument("action", choices=("run",))
-    pl.add_argument("file", type=Path)
+                        "recipe writes where you are); ${HERE} is the recipe's own folder, for its sibling files.",
+                        epilog="examples:\n  hodata pipeline run pipelines/dexycb_minus.yaml --set DEXYCB=/data/DexYCB "
+                        "--dry-run\n  hodata pipeline run pipelines/train_obman.yaml --set RESNET18=resnet18-f37072fd.pth "
+                        "--only train")
+    pl.add_argument("action", choices=("run",), help="what to do with the recipe")
+    pl.add_argument("file", type=Path, help="the recipe (YAML), e.g. pipelines/demo.yaml")
     pl.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="override a recipe variable")
     pl.add_argument("--dry-run", action="store_true", help="print the stages and what would be skipped")
     pl.add_argument("--only", action="append", default=[], metavar="STAGE", help="run only the named stage(s)")
     pl.set_defaults(func=cmd_pipeline)
     d = sub.add_parser("demo", help="generate sample data, convert it, verify it, print the summary")
     d.add_argument("--out", default="demo_out", help="working directory (default ./demo_out)")
-    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--workers", type=int, default=2, help="conversion worker processes")
     d.set_defaults(func=cmd_demo)
     return p
 

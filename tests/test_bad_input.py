@@ -300,3 +300,23 @@ def test_a_preset_that_selects_nothing_is_one_line_unless_allowed(dex_tree, tmp_
     p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_tree, "--split", "s1-test", "--out",
                    tmp_path / "allowed", "--no-progress", "--allow-empty", check=0)
     assert "0 samples" in p.stdout
+
+
+def test_a_root_one_level_too_high_or_too_low_names_the_folder_that_looks_right(dex_tree, tmp_path):
+    """The usual slip: --root at the download folder that holds the tree, or inside the tree."""
+    from hodata.synthetic import obman
+
+    for wrong in (dex_tree.parent, dex_tree / "calibration"):
+        p = run_hodata("convert", "--dataset", "dexycb", "--root", wrong, "--split", "s0-val", "--out",
+                       tmp_path / "o", check=2)
+        assert one_line_error(p).endswith(f"looks like one: --root {dex_tree}"), p.stderr
+    g = obman.generate(tmp_path / "dl" / "obman", tmp_path / "dl" / "sn")
+    for wrong in (g.root.parent, g.root / "train", g.root / "train" / "meta"):
+        p = run_hodata("convert", "--dataset", "obman", "--root", wrong, "--shapenet-root", g.shapenet_root,
+                       "--split", "train", "--out", tmp_path / "o", check=2)
+        msg = one_line_error(p)
+        assert ("looks like one: --root " + str(g.root)) in msg or wrong == g.root / "train" / "meta", msg
+    # nothing that looks right nearby: the message stays the plain one
+    p = run_hodata("convert", "--dataset", "ho3d", "--root", g.root, "--split", "train", "--out", tmp_path / "o",
+                   check=2)
+    assert "not an HO-3D tree" in one_line_error(p) and "looks like one" not in one_line_error(p)

@@ -42,3 +42,42 @@ def test_progress_is_plain_lines_when_not_a_terminal():
     quiet = io.StringIO()
     progress(10, "x", file=quiet, enabled=False).update(5)
     assert quiet.getvalue() == ""
+
+
+def test_every_argument_is_documented_with_its_default():
+    """Each subcommand's options and positionals carry help text; every option whose default is a
+    value shows it in --help (the help formatter appends it); each subcommand but presets has
+    examples."""
+    import argparse
+
+    from hodata.cli import build_parser
+
+    p = build_parser()
+    subs = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction)).choices
+    for name, sp in subs.items():
+        text = sp.format_help()
+        for a in sp._actions:
+            if isinstance(a, argparse._HelpAction):
+                continue
+            assert a.help, f"{name} {a.dest}: no help"
+            if a.option_strings and a.default not in (None, False, [], argparse.SUPPRESS):
+                assert "default" in sp._get_formatter()._get_help_string(a), f"{name} {a.dest}"
+        assert name == "presets" or "examples:" in text or name in ("card", "demo"), name
+    gen = subs["generate"].format_help()
+    from hodata.synthetic import GENERATORS
+
+    assert all(f"  {d}: " in gen for d in GENERATORS)
+    assert "(default: 1)" in " ".join(subs["generate"].format_help().split())  # --frames
+
+
+def test_stats_writes_into_the_output_by_default(tmp_path):
+    from helpers import run_hodata
+    from hodata.synthetic import ho3d
+
+    ho3d.generate(tmp_path / "HO3D", frames_per_sequence=1)
+    run_hodata("convert", "--dataset", "ho3d", "--root", tmp_path / "HO3D", "--split", "train", "--out",
+               tmp_path / "o", "--no-progress", "--workers", "1", check=0)
+    p = run_hodata("stats", tmp_path / "o", check=0)
+    assert (tmp_path / "o" / "report" / "report.html").is_file() and "o/report/report.html" in p.stdout
+    p = run_hodata("stats", "s3://bucket/x", check=2)
+    assert "--out is required" in p.stderr

@@ -175,6 +175,36 @@ def add_source_options(parser, sources) -> None:
             opt.add_to(parser)
 
 
+def nearby_root(root: Path, is_root, limit: int = 400) -> Path | None:
+    """The first of ``root``'s parent, its sub-folders and theirs (at most ``limit`` folders
+    looked at, in name order) for which ``is_root`` holds: the root a user meant when they
+    gave one a level too high or too low."""
+    root = Path(root)
+    looked = 0
+
+    def subdirs(p: Path):
+        try:
+            return sorted(c for c in p.iterdir() if c.is_dir() and not c.name.startswith("."))
+        except OSError:
+            return []
+
+    candidates = [root.parent] if root.parent != root else []
+    children = subdirs(root)
+    candidates += children
+    for c in children:
+        candidates += subdirs(c)
+        if len(candidates) > limit:
+            break
+    for c in candidates[:limit]:
+        looked += 1
+        try:
+            if c.resolve() != root.resolve() and is_root(c):
+                return c
+        except OSError:
+            continue
+    return None
+
+
 class Source(ABC):
     name: ClassVar[str]
     description: ClassVar[str] = ""
@@ -209,6 +239,19 @@ class Source(ABC):
                 raise UsageError(f"--mano-dir: {self.name} does not use MANO files")
             self._mano = mano.load_models(self.options.mano_dir)
             self.derived["mano_files"] = {s: m.source for s, m in self._mano.items()}
+
+    @staticmethod
+    def is_root(path: Path) -> bool:
+        """Whether ``path`` looks like this dataset's root (what its first check tests); used to
+        point a user whose --root is a level too high or too low at the folder that looks right."""
+        return False
+
+    def not_a_tree(self, what: str) -> UsageError:
+        """The usage error for a --root that is not this dataset's tree, naming a nearby folder
+        (the parent, a child or a grandchild) that looks like one."""
+        near = nearby_root(self.root, type(self).is_root)
+        hint = f"; {near} looks like one: --root {near}" if near else ""
+        return UsageError(f"--root {self.root}: {what}{hint}")
 
     def mano_vertices(self, arrays: dict, convention: str, side: str):
         """Camera-frame MANO vertices of a sample's stored parameters, when ``--mano-dir`` was given."""

@@ -119,10 +119,14 @@ class DexYCB(Source):
     extras_supported = ("depth", "seg")
     mano_capable = True
 
+    @staticmethod
+    def is_root(path: Path) -> bool:
+        return (path / "calibration").is_dir()
+
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        if not (self.root / "calibration").is_dir():
-            raise UsageError(f"--root {self.root}: not a DexYCB tree (no calibration/ folder)")
+        if not self.is_root(self.root):
+            raise self.not_a_tree("not a DexYCB tree (no calibration/ folder)")
         by_date = {s[:8]: i for i, s in enumerate(SUBJECTS)}
         self.subject_dirs: dict[int, str] = {}
         for d in sorted(p.name for p in self.root.iterdir() if p.is_dir()):
@@ -130,7 +134,7 @@ class DexYCB(Source):
             if m and m.group(1) in by_date:
                 self.subject_dirs[by_date[m.group(1)]] = d
         if not self.subject_dirs:
-            raise UsageError(f"--root {self.root}: not a DexYCB tree (no 2020MMDD-subject-NN folders)")
+            raise self.not_a_tree("not a DexYCB tree (no 2020MMDD-subject-NN folders)")
         missing = [SUBJECTS[i] for i in range(10) if i not in self.subject_dirs]
         if missing:
             self.warnings.append(f"tree lacks {len(missing)} of 10 subjects: {', '.join(missing)}")

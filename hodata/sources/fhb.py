@@ -126,10 +126,14 @@ class FHB(Source):
     PRESETS = PRESETS
     Options = FHBOptions
 
+    @staticmethod
+    def is_root(path: Path) -> bool:
+        return (path / HAND_DIR).is_dir() and (path / SPLIT_FILE).is_file()
+
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        if not (self.root / HAND_DIR).is_dir() or not (self.root / SPLIT_FILE).is_file():
-            raise UsageError(f"--root {self.root}: not an FHB tree (needs {HAND_DIR}/ and {SPLIT_FILE})")
+        if not self.is_root(self.root):
+            raise self.not_a_tree(f"not an FHB tree (needs {HAND_DIR}/ and {SPLIT_FILE})")
         if not (self.root / "Subjects_info").is_dir():
             raise UsageError(f"--root {self.root}: Subjects_info/ missing (frame counts come from it)")
         present = [d for d in OBJECT_POSE_DIRS if (self.root / d).is_dir()]

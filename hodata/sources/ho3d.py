@@ -138,12 +138,14 @@ class HO3D(Source):
     Options = HO3DOptions
     mano_capable = True
 
+    @staticmethod
+    def is_root(path: Path) -> bool:
+        return any((path / d).is_dir() for d in LIST_FILES) and any((path / f).is_file() for f in LIST_FILES.values())
+
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        if not any((self.root / d).is_dir() for d in LIST_FILES) or not any(
-                (self.root / f).is_file() for f in LIST_FILES.values()):
-            raise UsageError(f"--root {self.root}: not an HO-3D tree (needs train/ or evaluation/ and train.txt "
-                             "or evaluation.txt)")
+        if not self.is_root(self.root):
+            raise self.not_a_tree("not an HO-3D tree (needs train/ or evaluation/ and train.txt or evaluation.txt)")
         models = self.options.ycb_models
         self.models_dir = Path(models) if models else self.root / "models"
         self.options = dataclasses.replace(self.options, ycb_models=str(self.models_dir))

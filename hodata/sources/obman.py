@@ -89,10 +89,14 @@ class ObMan(Source):
     Options = ObManOptions
     extras_supported = ("depth", "seg")
 
+    @staticmethod
+    def is_root(path: Path) -> bool:
+        return any((path / s / "meta").is_dir() for s in SPLITS)
+
     def __init__(self, root, options=None):
         super().__init__(root, options)
-        if not any((self.root / s / "meta").is_dir() for s in SPLITS):
-            raise UsageError(f"--root {self.root}: not an ObMan tree (no train/, val/ or test/ with meta/)")
+        if not self.is_root(self.root):
+            raise self.not_a_tree("not an ObMan tree (no train/, val/ or test/ with meta/)")
         self.shapenet_root = Path(self.options.shapenet_root)
         if not self.shapenet_root.is_dir():
             raise UsageError(f"--shapenet-root {self.shapenet_root}: not a directory")

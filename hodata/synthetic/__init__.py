@@ -23,6 +23,20 @@ GENERATORS = {
     "fhb": "hodata.synthetic.fhb",
 }
 
+# What each generator writes, for ``hodata generate --help`` (kept here, not in the modules, so
+# the help does not import them).
+WRITES = {
+    "dexycb": ("calibration/, models/ and 2020MMDD-subject-NN/<sequence>/<camera serial>/ (color_*.jpg, "
+               "aligned_depth_to_color_*.png, labels_*.npz, meta.yml) for --subjects (default: subject 01, its 100 "
+               "sequences x 8 cameras), --frames per sequence (0: the real counts; --meta-only: no frame files)"),
+    "ho3d": ("train.txt, evaluation.txt, train|evaluation/<SEQ>/{rgb,meta}/ and models/ (YCB meshes), --frames per "
+             "sequence; --version v3: the v3 release's layout (JPEG frames, calibration/, manual_annotations/)"),
+    "obman": ("OUT/obman/{train,val,test}/{rgb,segm,depth,meta}/ and OUT/ShapeNetCore.v2/<synset>/<model>/models/; "
+              "6 / 2 / 3 samples times --frames, rendered hands (the synthetic MANO-shaped asset) and objects"),
+    "fhb": ("data_split_action_recognition.txt, Subjects_info/, Hand_pose_annotation_v1/, Object_6D_pose_annotation_v1/, "
+            "Object_models/ and Video_files/Subject_N/<action>/<seq>/color/ for a few subjects and actions"),
+}
+
 
 def generator(dataset: str):
     """The generator module of ``dataset``; KeyError for a dataset without one."""
