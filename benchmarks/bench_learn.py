@@ -85,7 +85,7 @@ def run(cfg: dict, out: Path, train_dirs, steps: int, seed: int, model: dict | N
 
     c = dict(cfg, out=str(out), train=[str(d) for d in train_dirs], eval=[], seed=seed, max_steps=steps)
     c["model"] = {**(cfg.get("model") or {}), **(model or {})}
-    c["stages"] = [{"epochs": 10 ** 6, "lr": cfg["stages"][0]["lr"], "freeze_encoders": False}]
+    c["stages"] = cfg["stages"]  # the recipe's schedule, cut at ``steps``
     if init_from:
         c["init_from"] = str(init_from)
     t = time.perf_counter()

@@ -212,3 +212,56 @@ def test_ho3d_auc_uses_100_thresholds_over_0_to_50mm():
     # 0.5 + 79 steps out of 99 -> 79.5 / 99 = 0.80303 (50 thresholds would give 0.80612)
     assert s["xyz_auc3d"] == pytest.approx(79.5 / 99, abs=1e-12)
     assert s["xyz_mean3d"] == pytest.approx(1.0)  # cm
+
+
+def test_ho3d_scale_translation_alignment_uses_the_wrist_to_middle_mcp_bone_and_f_at_5_mm():
+    """The challenge's scale/translation alignment scales the prediction so that its wrist ->
+    middle MCP bone (HO-3D joint 4) has the ground truth's length and puts its wrist on the
+    ground truth's; F@5 counts neighbours nearer than 5 mm, F@15 than 15 mm. Expectations by
+    hand, on a case where another bone or threshold gives other numbers."""
+    rng = np.random.default_rng(3)
+    gx = rng.normal(0, 0.04, (21, 3)) + [0, 0, 0.5]
+    px = gx.copy()
+    px[4] = px[0] + 1.5 * (gx[4] - gx[0])  # only the middle MCP's bone is 1.5x long
+    px = px + [0.1, 0, 0]
+    # by hand: scale 1/1.5 about the predicted wrist, wrist onto the GT wrist
+    aligned = (px - px[0]) / 1.5 + gx[0]
+    expected_cm = 100 * np.linalg.norm(aligned - gx, axis=1).mean()
+    other_bone = (px - px[0]) * (np.linalg.norm(gx[9] - gx[0]) / np.linalg.norm(px[9] - px[0])) + gx[0]
+    assert abs(100 * np.linalg.norm(other_bone - gx, axis=1).mean() - expected_cm) > 0.5  # the bone matters
+    # vertices 40 mm apart on a grid, every one moved 7 mm: each one's nearest neighbour is itself
+    grid = np.stack(np.meshgrid(*[np.arange(10)] * 3, indexing="ij"), -1).reshape(-1, 3)[:778] * 0.04
+    gv = grid + [0, 0, 0.5]
+    pv = gv + [0.007, 0, 0]
+    s = evaluation.evaluate_ho3d([[px.tolist()], [pv.tolist()]], [gx.tolist()], [gv.tolist()], expected_frames=None)
+    assert s["xyz_scale_trans_al_mean3d"] == pytest.approx(expected_cm, rel=1e-9)
+    assert s["f_score_5"] == 0.0 and s["f_score_15"] == 1.0
+    assert s["f_al_score_5"] == 1.0  # Procrustes takes the shift away
+
+
+def test_intersection_volume_closes_an_open_hand_surface_first():
+    """A hand mesh with an opening (as MANO's wrist): a sphere of 40 mm without its faces above
+    z = 20 mm, an object sphere (20 mm) penetrating it by 30 mm from the side. The volume counts
+    the object's points inside the *closed* hand — the sphere cut flat at the opening's rim —
+    computed here by a second method (random points against the solids' inequalities). Testing
+    points against the open surface instead loses every column that passes through the opening."""
+    r1, r2, pen = 0.040, 0.020, 0.030
+    d = r1 + r2 - pen
+    hv, hf = _sphere(r1, np.zeros(3))
+    centroid_z = hv[hf][:, :, 2].mean(1)
+    open_f = hf[centroid_z < 0.02]
+    rim = np.unique(open_f[np.isin(open_f, hf[centroid_z >= 0.02]).any(1)].ravel())
+    z_cut = float(np.median(hv[np.intersect1d(rim, np.unique(hf[centroid_z >= 0.02]))][:, 2]))
+    ov, of = _sphere(r2, np.array([d, 0.0, 0.0]))
+    rng = np.random.default_rng(0)
+    lo, hi = np.array([d - r2, -r2, -r2]), np.array([r1, r2, r2])
+    pts = rng.uniform(lo, hi, (2_000_000, 3))
+    inside = ((pts ** 2).sum(1) < r1 ** 2) & (pts[:, 2] < z_cut) & (((pts - [d, 0, 0]) ** 2).sum(1) < r2 ** 2)
+    expected = inside.mean() * np.prod(hi - lo)
+    vol = metrics.intersection_volume(hv, open_f, ov, of)
+    assert vol == pytest.approx(expected, rel=0.08), (vol * 1e6, expected * 1e6)
+    # the open surface itself, tested as the mutation would: far less
+    pitch = 0.0005
+    axes = [np.arange(a + pitch * 0.5013, b, pitch) for a, b in zip(lo, hi)]
+    open_vol = (metrics.grid_inside(ov, of, *axes) & metrics.grid_inside(hv, open_f, *axes)).sum() * pitch ** 3
+    assert open_vol < 0.8 * expected, (open_vol * 1e6, expected * 1e6)
