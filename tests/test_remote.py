@@ -181,3 +181,24 @@ def test_an_unreachable_server_is_one_line_and_exit_2(tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr
     errors = [line for line in p.stderr.splitlines() if line.startswith("hodata: error:")]
     assert len(errors) == 1 and "failed after 5 attempts" in errors[0]
+
+
+def test_a_reconverted_remote_output_is_not_read_from_the_old_cached_shards(dex_tree, s0_val, server, tmp_path):
+    """The same URL, the same shard names, new contents (converted again with other image
+    options): the cache holds the first conversion's shards, and the loader must read the new
+    ones (the cache name carries each shard's sha256 from the manifest)."""
+    pytest.importorskip("torch")
+    from hodata.stream import LoaderConfig, make_loader
+
+    root, url = _served(s0_val, server)
+    cache = tmp_path / "cache"
+    base = dict(mode="eval", batch_size=8, num_workers=0, crop_size=64, object_points=16)
+    first = list(make_loader(LoaderConfig(dirs=[url], cache_dir=str(cache), **base)))
+    again = convert_dexycb(dex_tree, "s0-val", tmp_path / "again", "--shard-size", "40", "--max-side", "320")
+    shutil.rmtree(root)
+    shutil.copytree(again, root)
+    new_local = list(make_loader(LoaderConfig(dirs=[again], **base)))
+    new_remote = list(make_loader(LoaderConfig(dirs=[url], cache_dir=str(cache), **base)))
+    assert [b["key"] for b in new_remote] == [b["key"] for b in first]
+    assert all(np.array_equal(a["image"].numpy(), b["image"].numpy()) for a, b in zip(new_local, new_remote))
+    assert not all(np.array_equal(a["image"].numpy(), b["image"].numpy()) for a, b in zip(first, new_remote))
