@@ -25,7 +25,7 @@ def hf_split_name(preset: str) -> str:
     """The Hugging Face split an output of ``preset`` is: its role (train / validation / test),
     since split names may not contain '-'; any other preset name with '-' turned into '_'."""
     name = preset.lower()
-    for suffix, split in (("train", "train"), ("val", "validation"), ("test", "test"), ("evaluation", "test")):
+    for suffix, split in (("train", "train"), ("trainval", "train"), ("val", "validation"), ("test", "test"), ("evaluation", "test")):
         if name == suffix or name.endswith(("-" + suffix, "_" + suffix)):
             return split
     return re.sub(r"\W", "_", name)

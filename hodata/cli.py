@@ -300,10 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--version", choices=("v2", "v3"), default="v2", help="ho3d: the release to imitate")
     g.add_argument("--seed", type=int, default=0, help="random seed of the generated values")
     g.set_defaults(func=cmd_generate)
-    e = sub.add_parser("eval", help="official benchmark metrics: ho3d (challenge) or dexycb (hand pose)",
+    e = sub.add_parser("eval", help="official benchmark metrics: ho3d (challenge), dexycb (hand pose), oakink (HMR)",
                        epilog="examples:\n  hodata eval ho3d --pred pred.json --gt-xyz evaluation_xyz.json "
                        "--gt-verts evaluation_verts.json --out scores/\n"
-                       "  hodata eval dexycb --results results.txt --split-dir /tmp/s0-test --out scores/")
+                       "  hodata eval dexycb --results results.txt --split-dir /tmp/s0-test --out scores/\n"
+                       "  hodata eval oakink --results oakink_results.npz --split-dir /tmp/sp2-test --out scores/")
     from hodata.protocols import PROTOCOLS
 
     e.add_argument("benchmark", choices=sorted(PROTOCOLS), help="which benchmark's protocol")
@@ -313,8 +314,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--version", choices=("v2", "v3"), default="v2",
                    help="ho3d: the challenge release (v2: 11,524 frames; v3: 20,137); never mix the two")
     e.add_argument("--frames", type=int, default=None, help="ho3d: expected frame count (default: the release's)")
-    e.add_argument("--results", type=Path, help="dexycb: result file (index + 63 numbers in mm per line)")
-    e.add_argument("--split-dir", type=location, help="dexycb: the converted output of the evaluated split (s0-test, ...)")
+    e.add_argument("--results", type=Path, help="dexycb: result file (index + 63 numbers in mm per line); oakink: "
+                   ".npz of keys, joints3d and optionally hand_verts (metres, camera frame)")
+    e.add_argument("--split-dir", type=location,
+                   help="dexycb, oakink: the converted output of the evaluated split (s0-test, sp2-test, ...)")
+    e.add_argument("--root-joint", type=int, default=9,
+                   help="oakink: the joint the predictions are aligned on (9 middle MCP, 0 wrist)")
     e.add_argument("--out", type=Path, help="folder for scores.txt / scores.json (ho3d) or dexycb_hpe.json")
     e.set_defaults(func=cmd_eval)
     st = sub.add_parser("stats", help="statistics report (HTML, PNG plots, stats.json) of one or more outputs",

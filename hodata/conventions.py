@@ -86,6 +86,15 @@ MANO_CONVENTIONS = {
         "flat_hand_mean": True,
         "tips": "manopth",
     },
+    "oakink_aa48": {
+        "description": "OakInk-Image general_info hand_pose: 16 world-frame quaternions (w, x, y, z) converted "
+        "as the toolkit does (root aa(R_cw @ R(q_0)), fingers aa(q_1..15)) to 48 axis-angle in the camera frame, "
+        "flat_hand_mean=True, hand_shape betas; mano_trans = hand_j[0] - J_rest(betas)[0] (camera frame, NaN "
+        "without --mano-dir); mano_to_cam is the identity",
+        "pose_format": "axisangle48",
+        "flat_hand_mean": True,
+        "tips": "manopth",
+    },
 }
 
 # Fingertip vertex ids (thumb, index, middle, ring, little) per tip set.

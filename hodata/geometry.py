@@ -54,6 +54,53 @@ def axis_angle_to_matrix(rvec) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
 
 
+def quaternion_to_matrix(q) -> np.ndarray:
+    """Unit quaternions (..., 4), **real part first** (w, x, y, z), -> rotation matrices (..., 3, 3).
+    (scipy's ``Rotation.from_quat`` takes the real part last.)"""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def quaternion_to_axis_angle(q) -> np.ndarray:
+    """Quaternions (..., 4), (w, x, y, z), -> axis-angle (..., 3) as pytorch3d computes it: angle
+    2·atan2(|v|, w), not folded into [0, π] (a quaternion with w < 0 gives an angle above π —
+    the same rotation)."""
+    q = np.asarray(q, dtype=np.float64)
+    v = q[..., 1:]
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = np.arctan2(norm, q[..., :1])
+    angle = 2 * half
+    small = np.abs(angle) < 1e-6
+    # sin(half) / angle, with its Taylor series where the angle is tiny
+    ratio = np.where(small, 0.5 - angle ** 2 / 48, np.sin(half) / np.where(small, 1.0, angle))
+    return v / ratio
+
+
+def matrix_to_quaternion(R) -> np.ndarray:
+    """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z) with w >= 0 (the candidate with the
+    largest component, so it is well conditioned for every rotation)."""
+    R = np.asarray(R, dtype=np.float64)
+    m = R
+    t = np.trace(m)
+    cands = np.array([[1 + t, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]],
+                      [m[2, 1] - m[1, 2], 1 + m[0, 0] - m[1, 1] - m[2, 2], m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]],
+                      [m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 - m[0, 0] + m[1, 1] - m[2, 2], m[1, 2] + m[2, 1]],
+                      [m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m[0, 0] - m[1, 1] + m[2, 2]]])
+    q = cands[int(np.argmax(np.diag(cands)))]
+    q = q / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def matrix_to_axis_angle(R) -> np.ndarray:
+    """Rotation matrix (3, 3) -> axis-angle (3,), angle in [0, π]."""
+    return quaternion_to_axis_angle(matrix_to_quaternion(R))
+
+
 def project(points, K) -> np.ndarray:
     """Pinhole projection of camera-frame (N, 3) points with intrinsics K -> (N, 2) pixels, or
     of stacked points (B, N, 3) with B intrinsics (B, 3, 3) -> (B, N, 2)."""

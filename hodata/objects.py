@@ -156,15 +156,31 @@ class ObjectTable:
 CACHE_VERSION = 1
 
 
+RECENTRE = ("bbox",)  # how a source's annotations expect its meshes placed (None: as in the file)
+
+
+def recentred(vertices: np.ndarray, how: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices a source's object poses apply to, and the offset subtracted from the file's:
+    ``"bbox"`` moves the axis-aligned bounding box's centre to the origin (OakInk's toolkit)."""
+    if how is None:
+        return vertices, np.zeros(3)
+    if how != "bbox":
+        raise ValueError(f"unknown re-centring {how!r} (choose from {RECENTRE})")
+    centre = (vertices.min(0) + vertices.max(0)) / 2
+    return vertices - centre, centre
+
+
 def _load_one(args):
-    object_id, path, n_points, base_seed, source_root, cache = args
+    object_id, path, n_points, base_seed, source_root, cache, recentre = args
     try:
         if not Path(path).is_file():
             raise SampleError(f"object model missing: {path}")
         digest = sha256_file(path)
         rel = os.path.relpath(path, source_root) if source_root else str(path)
         seed = object_seed(object_id, base_seed)
-        entry = Path(cache) / f"{digest}-{Path(path).suffix[1:]}-{n_points}-{seed}-v{CACHE_VERSION}.npz" if cache else None
+        how = f"-{recentre}" if recentre else ""
+        entry = (Path(cache) / f"{digest}-{Path(path).suffix[1:]}-{n_points}-{seed}{how}-v{CACHE_VERSION}.npz"
+                 if cache else None)
         hit = False
         if entry is not None and entry.is_file():
             try:
@@ -175,6 +191,7 @@ def _load_one(args):
                 hit = False
         if not hit:
             v, f = load_mesh(path)
+            v = recentred(v, recentre)[0]
             pts = sample_surface(v, f, n_points, seed)
             if entry is not None:
                 try:
@@ -185,20 +202,24 @@ def _load_one(args):
                 except OSError:
                     pass  # caching is an optimisation; an unwritable cache is not an error
         meta = {"source": rel, "sha256": digest, "vertices": len(v), "faces": len(f)}
+        if recentre:
+            meta["recentred"] = recentre
         return object_id, (v, f, pts, meta), None, hit
     except SampleError as e:
         return object_id, None, str(e), False
 
 
 def build(paths: dict[str, Path], *, n_points: int = DEFAULT_SURFACE_POINTS, seed: int = 0,
-          pool=None, source_root: Path | None = None, cache: Path | None | str = "default") -> ObjectTable:
+          pool=None, source_root: Path | None = None, cache: Path | None | str = "default",
+          recentre: str | None = None) -> ObjectTable:
     """Load every object of ``paths`` (id -> model file) once, in parallel with ``pool``;
     failures are kept in ``info``. Meshes come from the cache (``files.cache_dir("objects")``:
     keyed by the file's sha256 and the sampling settings, so a changed file is never served
-    stale) when their file is unchanged; ``table.cache_hits`` says how many did."""
+    stale) when their file is unchanged; ``table.cache_hits`` says how many did. ``recentre``
+    (see ``recentred``) places every mesh as the source's poses expect."""
     cache = cache_dir("objects") if cache == "default" else cache
-    jobs = [(oid, Path(p), n_points, seed, str(source_root) if source_root else None, str(cache) if cache else None)
-            for oid, p in sorted(paths.items())]
+    jobs = [(oid, Path(p), n_points, seed, str(source_root) if source_root else None, str(cache) if cache else None,
+             recentre) for oid, p in sorted(paths.items())]
     if pool is not None and len(jobs) > 1:
         results = list(pool.imap(_load_one, jobs, chunksize=max(1, len(jobs) // 64)))
     else:

@@ -15,6 +15,14 @@ refused before it can run.
 * ``stub_modules``: module prefixes (e.g. ``"chumpy"``) whose classes become inert
   :class:`Stub` records of their pickled state, for callers that resolve them themselves.
 * ``extra``: a mapping ``(module, name) -> object`` of further allowed globals.
+* ``torch_tensors=True``: tensors pickled by torch with plain ``pickle.dump`` (OakInk's
+  ``general_info``) come back as numpy arrays **without importing torch**: exactly three more
+  globals are admitted — ``torch._utils._rebuild_tensor_v2``, ``torch.storage._load_from_bytes``
+  and ``collections.OrderedDict`` (its hooks) — implemented here. The storage's bytes are a
+  legacy ``torch.save`` blob (magic number, protocol 1001, system info, the storage as a
+  persistent id naming ``torch.<Type>Storage``, its key list, then per key an int64 element count
+  and the raw little-endian elements), read by a second restricted unpickler; an array is built
+  only from elements present in the blob, C-contiguous, within the same element budgets.
 
 Every numpy dtype is checked **as built**, not by its flags: only booleans, integers, floats,
 complex numbers and byte/unicode strings, without fields or sub-arrays, and a dtype's pickled
@@ -278,8 +286,132 @@ def check_plain(obj, source: str = "pickle", max_expanded: int = MAX_EXPANDED) -
             stack.append((c, depth + 1, False))
 
 
-def loads(data: bytes, *, source: str = "pickle", stub_modules=(), extra=None):
-    """Unpickle plain data from bytes. Python 2 pickles are read with latin-1, as the datasets need."""
+# --- torch tensors without torch ----------------------------------------------------------------
+# torch.<Type>Storage -> numpy dtype (little-endian). bfloat16, complex and quantized storages
+# have no plain numpy equivalent here and are refused.
+TORCH_STORAGE_DTYPES = {
+    "FloatStorage": "<f4", "DoubleStorage": "<f8", "HalfStorage": "<f2", "LongStorage": "<i8",
+    "IntStorage": "<i4", "ShortStorage": "<i2", "CharStorage": "|i1", "ByteStorage": "|u1", "BoolStorage": "|b1",
+}
+TORCH_LEGACY_MAGIC = 0x1950a86a20f9469cfc6c
+TORCH_LEGACY_PROTOCOL = 1001
+
+
+class _StorageType:
+    """What ``torch.<Type>Storage`` resolves to inside a storage blob: its numpy dtype only."""
+
+    def __init__(self, name):
+        self.name, self.dtype = name, np.dtype(TORCH_STORAGE_DTYPES[name])
+
+
+class _StorageUnpickler(RestrictedUnpickler):
+    """The pickle of one storage inside a legacy blob: a persistent id
+    ``("storage", torch.<Type>Storage, key, location, numel, view_metadata)`` and nothing else."""
+
+    def __init__(self, file, **kwargs):
+        super().__init__(file, **kwargs)
+        self.storages: dict[str, tuple[np.dtype, int]] = {}
+
+    def find_class(self, module, name):
+        if module == "torch" and name in TORCH_STORAGE_DTYPES:
+            return _StorageType(name)
+        raise UnsafePickleError(f"{self.source}: refused to load {module}.{name} inside a tensor's storage")
+
+    def persistent_load(self, pid):
+        if not (isinstance(pid, tuple) and len(pid) == 6 and pid[0] == "storage" and isinstance(pid[1], _StorageType)
+                and isinstance(pid[2], str) and isinstance(pid[4], int) and 0 <= pid[4] <= MAX_ARRAY_ELEMENTS
+                and pid[5] is None):
+            raise UnsafePickleError(f"{self.source}: a tensor storage id {str(pid)[:80]!r} is not a plain storage")
+        self.storages[pid[2]] = (pid[1].dtype, pid[4])
+        return ("storage", pid[2])
+
+
+def _torch_load_from_bytes(source: str):
+    def load_from_bytes(blob):
+        if not isinstance(blob, (bytes, bytearray)):
+            raise UnsafePickleError(f"{source}: a tensor storage from a {type(blob).__name__}")
+        f = io.BytesIO(bytes(blob))
+
+        def plain(what):
+            try:
+                return RestrictedUnpickler(f, source=source).load()
+            except UnsafePickleError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a truncated blob raises many kinds
+                raise UnsafePickleError(f"{source}: a tensor storage's {what} does not read ({e})") from None
+
+        if plain("magic number") != TORCH_LEGACY_MAGIC or plain("protocol") != TORCH_LEGACY_PROTOCOL:
+            raise UnsafePickleError(f"{source}: a tensor storage is not in torch's legacy format")
+        info = plain("system info")
+        if not isinstance(info, dict) or info.get("little_endian") is not True:
+            raise UnsafePickleError(f"{source}: a tensor storage that is not little-endian")
+        up = _StorageUnpickler(f, source=source)
+        try:
+            ref = up.load()
+        except UnsafePickleError:
+            raise
+        except Exception as e:  # noqa: BLE001
+            raise UnsafePickleError(f"{source}: a tensor storage does not read ({e})") from None
+        keys = plain("key list")
+        if not (isinstance(ref, tuple) and len(ref) == 2 and isinstance(keys, list) and keys == [ref[1]]
+                and ref[1] in up.storages):
+            raise UnsafePickleError(f"{source}: a tensor storage blob with other than one storage")
+        dtype, numel = up.storages[ref[1]]
+        head = f.read(8)
+        if len(head) != 8 or int.from_bytes(head, "little", signed=True) != numel:
+            raise UnsafePickleError(f"{source}: a tensor storage's element count differs from its id")
+        raw = f.read(numel * dtype.itemsize)
+        if len(raw) != numel * dtype.itemsize:
+            raise UnsafePickleError(f"{source}: a tensor storage holds fewer bytes than its {numel} elements")
+        return _TorchStorage(np.frombuffer(raw, dtype).copy())
+    return load_from_bytes
+
+
+class _TorchStorage:
+    """A storage read from its blob: only ``_rebuild_tensor_v2`` accepts it (it is not plain
+    data, so a pickle cannot keep one as a value)."""
+
+    def __init__(self, array):
+        self.array = array
+
+
+def _torch_rebuild_tensor_v2(source: str):
+    def rebuild(storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
+        if not isinstance(storage, _TorchStorage):
+            raise UnsafePickleError(f"{source}: _rebuild_tensor_v2 of a {type(storage).__name__}, not a storage")
+        if not (isinstance(size, tuple) and isinstance(stride, tuple) and len(size) == len(stride)
+                and all(isinstance(n, int) and n >= 0 for n in (*size, *stride, offset))):
+            raise UnsafePickleError(f"{source}: a tensor with size {size!r}, stride {stride!r}, offset {offset!r}")
+        n = int(np.prod(size, dtype=np.int64)) if size else 1
+        contiguous, acc = [], 1
+        for d in reversed(size):
+            contiguous.insert(0, acc)
+            acc *= d
+        if n > 1 and any(st != c for st, c, d in zip(stride, contiguous, size) if d > 1):
+            raise UnsafePickleError(f"{source}: a tensor that is not C-contiguous (stride {stride!r})")
+        if offset + n > len(storage.array):
+            raise UnsafePickleError(f"{source}: a tensor reaching past its storage ({offset} + {n} > "
+                                    f"{len(storage.array)})")
+        if hooks not in (None, {}) or metadata not in (None, {}):
+            raise UnsafePickleError(f"{source}: a tensor with backward hooks or metadata")
+        return storage.array[offset:offset + n].reshape(size).copy()
+    return rebuild
+
+
+def _torch_globals(source: str) -> dict:
+    import collections
+
+    return {("torch._utils", "_rebuild_tensor_v2"): _torch_rebuild_tensor_v2(source),
+            ("torch.storage", "_load_from_bytes"): _torch_load_from_bytes(source),
+            ("collections", "OrderedDict"): collections.OrderedDict}
+
+
+def loads(data: bytes, *, source: str = "pickle", stub_modules=(), extra=None, torch_tensors: bool = False):
+    """Unpickle plain data from bytes. Python 2 pickles are read with latin-1, as the datasets need.
+    ``torch_tensors``: tensors (pickled with plain ``pickle.dump``) come back as numpy arrays,
+    without torch (see the module docstring)."""
+    if torch_tensors:
+        extra = {**_torch_globals(source), **(extra or {})}
     try:
         obj = RestrictedUnpickler(io.BytesIO(data), source=source, stub_modules=stub_modules, extra=extra,
                                   encoding="latin1").load()
@@ -294,7 +426,7 @@ def loads(data: bytes, *, source: str = "pickle", stub_modules=(), extra=None):
     return obj
 
 
-def load(path, *, stub_modules=(), extra=None):
+def load(path, *, stub_modules=(), extra=None, torch_tensors: bool = False):
     """Unpickle plain data from a file; errors name the file."""
     from hodata.files import read_regular_file
 
@@ -303,4 +435,4 @@ def load(path, *, stub_modules=(), extra=None):
         data = read_regular_file(path, MAX_PICKLE_BYTES)
     except ValueError as e:
         raise pickle.UnpicklingError(str(e)) from None
-    return loads(data, source=str(path), stub_modules=stub_modules, extra=extra)
+    return loads(data, source=str(path), stub_modules=stub_modules, extra=extra, torch_tensors=torch_tensors)

@@ -6,7 +6,11 @@
 # * global_rotation: 6d: a continuous rotation for the hand's global orientation (axis-angle
 #   wraps at pi; from random encoders it learns markedly slower in a few hundred steps);
 # * augment: false: 400 steps are too few for augmentation to pay off;
-# * random encoders (no ImageNet weights on a machine without network).
+# * random encoders (no ImageNet weights on a machine without network);
+# * Adam 3e-4 for 4 epochs (300 steps of the 1,200 samples), then 3e-5 to the end — the paper's
+#   drop of the rate by 10x for its last stage, early: measured without exchange, seed 0, 400
+#   steps, held-out seen categories: 1e-4 throughout 51.4 mm (at 300 steps), 1e-3 -> 1e-4 46.0 mm,
+#   3e-4 -> 3e-5 42.9 mm.
 name: learnability
 out: runs/learnability
 seed: 0
@@ -16,6 +20,7 @@ eval: []
 model: {object_classes: 3, global_rotation: 6d}  # the training split has 3 categories
 loader: {batch_size: 16, num_workers: 1, crop_size: 64, shuffle_buffer: 400, augment: false}
 stages:
-  - {epochs: 1000, lr: 1.0e-4, freeze_encoders: false}
+  - {epochs: 4, lr: 3.0e-4, freeze_encoders: false}
+  - {epochs: 1000, lr: 3.0e-5, freeze_encoders: false}
 max_steps: 400
 log_every: 20

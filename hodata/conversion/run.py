@@ -38,7 +38,8 @@ def _object_table(source: Source, object_ids: set[str], opts: ConvertOptions) ->
     workers = (mp.get_context("fork").Pool(opts.workers, initializer=pool.ignore_sigint)
                if opts.workers > 1 and len(object_ids) > 1 else None)
     try:
-        table = objects_mod.build(paths, n_points=opts.surface_points, source_root=source.root, pool=workers)
+        table = objects_mod.build(paths, n_points=opts.surface_points, source_root=source.root, pool=workers,
+                                  recentre=source.object_recentre)
     finally:
         if workers is not None:
             workers.close()

@@ -14,6 +14,7 @@ import importlib
 PROTOCOLS = {
     "ho3d": "hodata.protocols.ho3d_challenge",
     "dexycb": "hodata.protocols.dexycb_hpe",
+    "oakink": "hodata.protocols.oakink_hmr",
 }
 
 

@@ -218,6 +218,8 @@ class Source(ABC):
     extras_supported: ClassVar[tuple[str, ...]] = ()
     # Sources whose MANO parameters can be turned into hand vertices with the user's MANO files.
     mano_capable: ClassVar[bool] = False
+    # How the object poses expect the meshes placed (hodata.objects.recentred): None = as in the file.
+    object_recentre: ClassVar[str | None] = None
 
     def __init__(self, root: Path, options: SourceOptions | dict | None = None):
         self.root = Path(root)

@@ -44,16 +44,22 @@ def read_image(path: Path, what: str = "image") -> bytes:
     return data
 
 
-def load_pickle_dict(path: Path) -> dict:
-    """A meta pickle through the restricted unpickler; it must hold a dict."""
+def load_pickle_value(path: Path, torch_tensors: bool = False):
+    """What an annotation pickle holds, through the restricted unpickler (``torch_tensors``:
+    tensors become numpy arrays, without torch); SampleError naming the file otherwise."""
     try:
-        meta = safe_pickle.load(path)
+        return safe_pickle.load(path, torch_tensors=torch_tensors)
     except FileNotFoundError:
         raise SampleError(f"missing {path}") from None
     except safe_pickle.UnsafePickleError as e:
         raise SampleError(f"unsafe pickle refused: {e}") from None
     except (pickle.UnpicklingError, OSError) as e:
         raise SampleError(f"corrupt meta pickle: {e}") from None
+
+
+def load_pickle_dict(path: Path, torch_tensors: bool = False) -> dict:
+    """A meta pickle through the restricted unpickler; it must hold a dict."""
+    meta = load_pickle_value(path, torch_tensors)
     if not isinstance(meta, dict):
         raise SampleError(f"{path}: not a dict but {type(meta).__name__}")
     return meta

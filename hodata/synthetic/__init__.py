@@ -21,6 +21,7 @@ GENERATORS = {
     "ho3d": "hodata.synthetic.ho3d",
     "obman": "hodata.synthetic.obman",
     "fhb": "hodata.synthetic.fhb",
+    "oakink": "hodata.synthetic.oakink",
 }
 
 # What each generator writes, for ``hodata generate --help`` (kept here, not in the modules, so
@@ -35,6 +36,9 @@ WRITES = {
               "6 / 2 / 3 samples times --frames, rendered hands (the synthetic MANO-shaped asset) and objects"),
     "fhb": ("data_split_action_recognition.txt, Subjects_info/, Hand_pose_annotation_v1/, Object_6D_pose_annotation_v1/, "
             "Object_models/ and Video_files/Subject_N/<action>/<seq>/color/ for a few subjects and actions"),
+    "oakink": ("image/anno/ (seq_all.json, the SP0/SP1/SP2/split0_ho lists, hand_j, hand_v, cam_intr, obj_transf and "
+               "torch-tensor general_info pickles), image/obj/ meshes and image/stream_release_v2/<seq>/<ts>/ PNGs "
+               "of 5 sequences (one handover) x 4 cameras x --frames (default 2)"),
 }
 
 
