@@ -38,10 +38,10 @@ def test_citations_are_in_the_readme_every_card_and_citation_cff():
 
     readme = (ROOT / "README.md").read_text()
     for key in ("chao2021dexycb", "hampali2020honnotate", "hasson2019obman", "garcia2018fhb", "romero2017mano",
-                "tse2022collaborative"):
+                "tse2022collaborative", "yang2022oakink"):
         assert f"{{{key}," in readme
     for card, key in (("dexycb", "chao2021dexycb"), ("ho3d", "hampali2020honnotate"), ("obman", "hasson2019obman"),
-                      ("fhb", "garcia2018fhb")):
+                      ("fhb", "garcia2018fhb"), ("oakink", "yang2022oakink")):
         text = (ROOT / "data_cards" / f"{card}.md").read_text()
         assert "```bibtex" in text and f"{{{key}," in text
         block = text.split("```bibtex", 1)[1].split("```", 1)[0]
