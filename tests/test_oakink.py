@@ -306,3 +306,20 @@ def test_the_hmr_protocol_by_hand(tree, tmp_path):
     _convert(tree, "sp2-train", train)
     assert "not an OakInk sp*-test" in one_line_error(run_hodata("eval", "oakink", "--results", tmp_path / "r.npz",
                                                                  "--split-dir", train, check=2))
+
+
+def test_the_loader_and_datasets_read_an_oakink_output(sp0, monkeypatch, tmp_path):
+    torch = pytest.importorskip("torch")
+    from hodata.stream import LoaderConfig, make_loader
+
+    keys = pq.read_table(sp0 / "index.parquet", columns=["key"]).column("key").to_pylist()
+    batches = list(make_loader(LoaderConfig(dirs=[sp0], mode="eval", batch_size=8, num_workers=0, crop_size=64)))
+    assert [k for b in batches for k in b["key"]] == keys
+    truth = {k: s for k, s in _samples(sp0)}
+    b = batches[0]
+    assert torch.allclose(b["joints3d"][0], torch.from_numpy(npy(truth[b["key"][0]]["joints3d.npy"])))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_DATASETS_CACHE", str(tmp_path / "hf"))
+    datasets = pytest.importorskip("datasets")
+    ds = datasets.load_dataset(str(sp0), split="train")  # sp0-trainval is a training split
+    assert sorted(ds["__key__"]) == sorted(keys)
