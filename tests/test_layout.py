@@ -27,16 +27,17 @@ def test_comments_cite_nothing_outside_the_repository():
     """Design notes cite public sources or the project's own files, never private documents."""
     pat = re.compile(r"(model|pipeline|dexycb|ho3d|obman|fhb|mano)\.md\s*§|§\s*\d|\.\./shared")
     offenders = [f"{p.relative_to(ROOT)}:{i}" for p in CODE + list((ROOT / "tests").glob("*.py"))
-                 + list((ROOT / "pipelines").glob("*"))
+                 + list((ROOT / "pipelines").glob("*")) + list((ROOT / "docs").rglob("*.md"))
+                 + [ROOT / "README.md", ROOT / "CHANGELOG.md"]
                  for i, line in enumerate(p.read_text().splitlines(), 1) if p.is_file() and pat.search(line)
                  and p.name != "test_layout.py"]
     assert not offenders, offenders
 
 
-def test_citations_are_in_the_readme_every_card_and_citation_cff():
+def test_citations_are_in_the_docs_every_card_and_citation_cff():
     import yaml
 
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "citing.md").read_text()  # the site's citing page (the README links to it)
     for key in ("chao2021dexycb", "hampali2020honnotate", "hasson2019obman", "garcia2018fhb", "romero2017mano",
                 "tse2022collaborative", "yang2022oakink"):
         assert f"{{{key}," in readme
