@@ -262,7 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "command resumes a stopped conversion to the same bytes.",
                        epilog="examples:\n"
                        "  hodata generate dexycb --out /tmp/src          # a small tree in DexYCB's layout\n"
-                       "  hodata convert --dataset dexycb --root /tmp/src/DexYCB --split s0-train --out /tmp/s0-train\n"
+                       "  hodata convert --dataset dexycb --root /tmp/src --split s0-train --out /tmp/s0-train\n"
                        "  hodata convert --dataset dexycb --root DexYCB --split minus-train --out out/ --dry-run\n"
                        "  hodata convert --dataset obman --root obman --shapenet-root ShapeNetCore.v2 --split train "
                        "--out s3://bucket/obman-train\n"

@@ -233,7 +233,7 @@ class Source(ABC):
         self.warnings: list[str] = []
         self._mano = None
         if not self.root.is_dir():
-            raise UsageError(f"--root {self.root}: not a directory")
+            raise self.not_a_tree("not a directory")
         if self.options.mano_dir:
             from hodata import mano
 
