@@ -80,9 +80,15 @@ def score(net, cfg, data_dir) -> dict:
     return {"hand_error_mm": round(s["hand_error_mm"], 2), "object_chamfer_mm2": round(s["object_chamfer_mm2"], 1)}
 
 
+REUSE = False  # --reuse: a run whose final.pt exists is not trained again
+
+
 def run(cfg: dict, out: Path, train_dirs, steps: int, seed: int, model: dict | None = None, init_from=None) -> Path:
     from model.train import train
 
+    if REUSE and (out / "final.pt").is_file():
+        print(f"  reused {out.name}", flush=True)
+        return out / "final.pt"
     c = dict(cfg, out=str(out), train=[str(d) for d in train_dirs], eval=[], seed=seed, max_steps=steps)
     c["model"] = {**(cfg.get("model") or {}), **(model or {})}
     c["stages"] = cfg["stages"]  # the recipe's schedule, cut at ``steps``
@@ -120,7 +126,10 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="model,none", help="comma-separated: model (the recipe), none, ...")
     ap.add_argument("--work", type=Path, default=None, help="keep data and runs here (default: a temp folder)")
     ap.add_argument("--threads", type=int, default=2, help="torch compute threads")
+    ap.add_argument("--reuse", action="store_true", help="keep runs of --work whose final.pt exists")
     a = ap.parse_args(argv)
+    global REUSE
+    REUSE = a.reuse
     sys.path.insert(0, str(ROOT))
     torch.set_num_threads(a.threads)
     cfg = yaml.safe_load(RECIPE.read_text())
