@@ -323,3 +323,19 @@ def test_the_loader_and_datasets_read_an_oakink_output(sp0, monkeypatch, tmp_pat
     datasets = pytest.importorskip("datasets")
     ds = datasets.load_dataset(str(sp0), split="train")  # sp0-trainval is a training split
     assert sorted(ds["__key__"]) == sorted(keys)
+
+
+def test_the_same_bytes_for_any_worker_count_and_strict_stops_at_a_bad_sample(tree, sp0, tmp_path):
+    import shutil
+
+    again = tmp_path / "again"
+    run_hodata("convert", "--dataset", "oakink", "--root", tree.root, "--split", "sp0-trainval", "--out", again,
+               "--workers", "1", "--shard-size", "16", "--no-progress", check=0)
+    for tar in sorted(sp0.glob("*.tar")):
+        assert (again / tar.name).read_bytes() == tar.read_bytes()
+    root = tmp_path / "OakInk"
+    shutil.copytree(tree.root, root)
+    item = tree.lists["split2/test"][0]
+    (root / "image" / "anno" / "hand_v" / f"{_stem(item)}.pkl").unlink()
+    p = _convert(type(tree)(root=root), "sp2-test", tmp_path / "strict", "--strict", check=1)
+    assert "hand_v" in p.stderr and "missing" in p.stderr
