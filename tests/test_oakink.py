@@ -213,8 +213,7 @@ def test_a_real_torch_pickle_reads_without_torch_and_hostile_ones_are_refused(tm
     assert forged != raw
     with pytest.raises(safe_pickle.UnsafePickleError):
         safe_pickle.loads(forged, torch_tensors=True)
-    assert collections  # OrderedDict hooks are admitted, nothing else from collections
-    with pytest.raises(safe_pickle.UnsafePickleError, match="collections.deque"):
+    with pytest.raises(safe_pickle.UnsafePickleError, match="collections.deque"):  # only OrderedDict (hooks)
         safe_pickle.loads(pickle.dumps({"q": collections.deque([1])}), torch_tensors=True)
 
 

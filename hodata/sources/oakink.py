@@ -33,7 +33,7 @@ import numpy as np
 from hodata import geometry, schema
 from hodata.errors import SampleError, UsageError
 from hodata.sources.base import Candidates, Preset, Source
-from hodata.sources.reading import checked_array, read_image
+from hodata.sources.reading import checked_array, load_pickle_dict, load_pickle_value, read_image
 
 IMAGE_SIZE = (848, 480)
 CAMERAS = ("north_east_color", "south_east_color", "north_west_color", "south_west_color")
@@ -205,14 +205,10 @@ class OakInkImage(Source):
         return [*(self._anno_path(f, row) for f in ANNO_FOLDERS), self._image_path(row)]
 
     def _array(self, folder: str, row, shape) -> np.ndarray:
-        from hodata.sources.reading import load_pickle_value
-
         path = self._anno_path(folder, row)
         return checked_array({folder: load_pickle_value(path)}, folder, shape, path)
 
     def read(self, row, extras=()) -> schema.Sample:
-        from hodata.sources.reading import load_pickle_dict
-
         joints = self._array("hand_j", row, (21, 3))
         verts = self._array("hand_v", row, (778, 3))
         K = self._array("cam_intr", row, (3, 3))
