@@ -95,7 +95,8 @@ def minus_val(dex_tree, tmp_path_factory):
 
 # The longest files first: under pytest-xdist (scripts/test.sh, whole files per worker) a long
 # file that starts last leaves the other core idle while it runs.
-LONGEST_FIRST = ("test_learnability.py", "test_model.py", "test_model_exchange.py", "test_stream.py", "test_s3.py")
+LONGEST_FIRST = ("test_learnability.py", "test_model.py", "test_model_exchange.py", "test_stream.py", "test_s3.py",
+                 "test_oakink.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
