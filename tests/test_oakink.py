@@ -63,7 +63,7 @@ def test_every_preset_is_its_shipped_list_in_order(tree, tmp_path):
             if not listed:
                 continue
             out = tmp_path / f"{mode}-{part}"
-            _convert(tree, f"{mode}-{part}", out)
+            _convert(tree, f"{mode}-{part}", out, "--dry-run")  # the plan alone: its index lists the keys
             keys = pq.read_table(out / "index.parquet", columns=["key"]).column("key").to_pylist()
             assert keys == [f"oakink_{_stem(i)}" for i in listed], (mode, part)
     # SP1 drops the handover across subject sets, SP2's test holds only its test object
@@ -71,7 +71,7 @@ def test_every_preset_is_its_shipped_list_in_order(tree, tmp_path):
     assert {i[0].split("_")[0] for i in tree.lists["split2/test"]} == gen_oakink.SP2_TEST
     # all = seq_all.json, the samples the 50 %-visible filter left out of the lists included
     out = tmp_path / "all"
-    _convert(tree, "all", out)
+    _convert(tree, "all", out, "--dry-run")
     n_all = pq.read_metadata(out / "index.parquet").num_rows
     assert n_all == len(tree.samples) > len(tree.lists["split0/trainval"]) + len(tree.lists["split0/test"])
 
