@@ -37,10 +37,11 @@ def run_demo(out: Path, workers: int = 2) -> int:
     for run in ("obman", "dexycb-minus"):
         rows = [json.loads(x) for x in (out / "runs" / run / "log.jsonl").read_text().splitlines()]
         k = max(1, len(rows) // 5)
-        first = sum(r["loss"] for r in rows[:k]) / k
-        last = sum(r["loss"] for r in rows[-k:]) / k
-        print(f"[demo] training {run}: {len(rows)} steps, mean loss of the first {k} steps {first:.0f} -> "
-              f"last {k} steps {last:.0f} ({out}/runs/{run}/loss.png)")
+        # the reconstruction terms (mm²), not the weighted sum: the balanced L_asso weight moves it
+        rec = [r.get("reconstruction", r["loss"]) for r in rows]
+        first, last = sum(rec[:k]) / k, sum(rec[-k:]) / k
+        print(f"[demo] training {run}: {len(rows)} logged steps, mean reconstruction loss of the first {k} "
+              f"{first:.0f} mm² -> last {k} {last:.0f} mm² ({out}/runs/{run}/loss.png)")
     scores = json.loads((out / "eval" / "scores.json").read_text())
     shown = {k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in scores.items() if k != "hand_pck_curve"}
     print(f"[demo] evaluation on minus-val: {json.dumps(shown)}")  # rounded for people; scores.json keeps all digits
