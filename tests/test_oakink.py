@@ -338,3 +338,18 @@ def test_the_same_bytes_for_any_worker_count_and_strict_stops_at_a_bad_sample(tr
     (root / "image" / "anno" / "hand_v" / f"{_stem(item)}.pkl").unlink()
     p = _convert(type(tree)(root=root), "sp2-test", tmp_path / "strict", "--strict", check=1)
     assert "hand_v" in p.stderr and "missing" in p.stderr
+
+
+def test_verify_stats_and_card_on_an_oakink_output(sp0, tmp_path):
+    import shutil
+
+    out = tmp_path / "sp0"
+    shutil.copytree(sp0, out)
+    assert "OK" in run_hodata("verify", out, "--no-progress", check=0).stdout
+    run_hodata("stats", out, "--out", tmp_path / "rep", check=0)
+    stats = json.loads((tmp_path / "rep" / "stats.json").read_text())
+    assert "oakink" in json.dumps(stats)
+    run_hodata("card", out, check=0)
+    card = (out / "README.md").read_text()
+    n = pq.read_metadata(out / "index.parquet").num_rows
+    assert "OakInk-Image" in card and f"{n:,}" in card and (out / "croissant.json").is_file()
