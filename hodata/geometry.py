@@ -84,8 +84,7 @@ def quaternion_to_axis_angle(q) -> np.ndarray:
 def matrix_to_quaternion(R) -> np.ndarray:
     """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z) with w >= 0 (the candidate with the
     largest component, so it is well conditioned for every rotation)."""
-    R = np.asarray(R, dtype=np.float64)
-    m = R
+    m = np.asarray(R, dtype=np.float64)
     t = np.trace(m)
     cands = np.array([[1 + t, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]],
                       [m[2, 1] - m[1, 2], 1 + m[0, 0] - m[1, 1] - m[2, 2], m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]],

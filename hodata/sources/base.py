@@ -180,7 +180,6 @@ def nearby_root(root: Path, is_root, limit: int = 400) -> Path | None:
     looked at, in name order) for which ``is_root`` holds: the root a user meant when they
     gave one a level too high or too low."""
     root = Path(root)
-    looked = 0
 
     def subdirs(p: Path):
         try:
@@ -196,7 +195,6 @@ def nearby_root(root: Path, is_root, limit: int = 400) -> Path | None:
         if len(candidates) > limit:
             break
     for c in candidates[:limit]:
-        looked += 1
         try:
             if c.resolve() != root.resolve() and is_root(c):
                 return c

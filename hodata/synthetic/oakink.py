@@ -89,14 +89,14 @@ def _hand(model, V_obj_w, distance, rng):
     fingers = rng.normal(0, 0.2, 45)
     betas = rng.normal(0, 0.25, 10)
     pose = np.concatenate([geometry.matrix_to_axis_angle(R_root), fingers])
-    v0, _ = mano.forward(model, pose, betas)
+    v0, j0 = mano.forward(model, pose, betas)
     n = rng.normal(size=3)
     n[2] = abs(n[2])
     n /= np.linalg.norm(n)
     support = V_obj_w[np.argmax(V_obj_w @ n)]
     low = int(np.argmin(v0 @ n))
     trans = support + distance * n - v0[low]
-    verts, joints = mano.forward(model, pose, betas, trans)
+    verts, joints = v0 + trans, j0 + trans  # MANO's translation only shifts its output
     quats = np.stack([_quat(R_root, rng, False)] + [_quat(geometry.axis_angle_to_matrix(a), rng, True)
                                                      for a in fingers.reshape(15, 3)])
     return verts, joints, quats, betas, trans

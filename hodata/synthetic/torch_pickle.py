@@ -31,9 +31,10 @@ class Tensor:
 
     def __init__(self, array):
         a = np.ascontiguousarray(array)
-        if a.dtype.newbyteorder("<") not in _STORAGE_OF and a.dtype not in _STORAGE_OF:
+        a = a.astype(a.dtype.newbyteorder("<"), copy=False)  # torch's storages are little-endian
+        if a.dtype not in _STORAGE_OF:
             raise TypeError(f"no torch storage for {a.dtype}")
-        self.array = a.astype(a.dtype.newbyteorder("<"), copy=False)
+        self.array = a
 
 
 def _global(module: str, name: str) -> bytes:
