@@ -346,14 +346,16 @@ def build_parser() -> argparse.ArgumentParser:
     cd.set_defaults(func=cmd_card)
     pl = sub.add_parser("pipeline", help="run a recipe of stages (convert, verify, stats, train, evaluate)",
                         description="Run a recipe's stages in order, skipping those whose done_when files exist. "
-                        "Relative paths in a recipe resolve against the folder you run it from (so a packaged "
-                        "recipe writes where you are); ${HERE} is the recipe's own folder, for its sibling files.",
+                        "Relative paths in a recipe resolve against the recipe's own folder (its stages run there), "
+                        "so it means the same from anywhere; a value you give with --set to a variable under "
+                        "'paths:' resolves against the folder you run from. ${HERE} is the recipe's folder, ${CWD} "
+                        "yours.",
                         epilog="examples:\n  hodata pipeline run pipelines/dexycb_minus.yaml --set DEXYCB=/data/DexYCB "
                         "--dry-run\n  hodata pipeline run pipelines/train_obman.yaml --set RESNET18=resnet18-f37072fd.pth "
                         "--only train")
     pl.add_argument("action", choices=("run",), help="what to do with the recipe")
     pl.add_argument("file", type=Path, help="the recipe (YAML), e.g. pipelines/demo.yaml")
-    pl.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="override a recipe variable")
+    pl.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="override a recipe variable (a 'paths:' one: relative to the current folder)")
     pl.add_argument("--dry-run", action="store_true", help="print the stages and what would be skipped")
     pl.add_argument("--only", action="append", default=[], metavar="STAGE", help="run only the named stage(s)")
     pl.set_defaults(func=cmd_pipeline)

@@ -4,7 +4,8 @@ convert → verify → stats → pretrain → fine-tune → evaluate.
 A recipe is data::
 
     name: dexycb-minus
-    vars: {DEXYCB: /data/DexYCB, OUT: /data/hodata}      # defaults; --set VAR=VALUE or $VAR override
+    paths: {DEXYCB: /data/DexYCB, OUT: out}              # path variables (below)
+    vars: {WORKERS: "8"}                                 # other variables, substituted as written
     stages:
       - name: convert dexycb minus-train
         hodata: [convert, --dataset, dexycb, --root, "${DEXYCB}", --split, minus-train, --out, "${OUT}/dexycb-minus-train"]
@@ -17,6 +18,15 @@ A stage runs ``hodata ARGS`` or ``python ARGS`` in a subprocess; it is skipped w
 ``done_when`` exists (a conversion's manifest is written last, a run's ``final.pt`` at its end),
 and a stage without ``done_when`` always runs (verify). The first failing stage stops the run
 with its exit code.
+
+**Where relative paths point.** Everything in a recipe is relative to the recipe's own folder:
+its stages run there, and ``done_when`` is read there, so a recipe means the same from any
+folder. A variable under ``paths`` is made absolute before it is substituted: its default
+against the recipe's folder, a value given with ``--set VAR=VALUE`` or the environment against
+the folder you run from (what you type is relative to where you are); an empty value stays
+empty. ``${HERE}`` is the recipe's folder and ``${CWD}`` the folder you run from. ``--set`` and
+the environment override ``vars`` and ``paths`` alike; ``vars`` values are substituted as
+written.
 """
 
 from __future__ import annotations
@@ -48,12 +58,17 @@ def load(path, overrides: dict | None = None) -> dict:
         raise UsageError(f"{path}: not valid YAML ({e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("stages"), list):
         raise UsageError(f"{path}: needs a 'stages' list")
-    # HERE = the recipe's own folder, so recipes can name their sibling config files.
-    variables = {"HERE": str(path.parent.resolve()), **{k: str(v) for k, v in (doc.get("vars") or {}).items()}}
-    for k in variables:
-        if k in os.environ:
-            variables[k] = os.environ[k]
-    variables.update({k: str(v) for k, v in (overrides or {}).items()})
+    here, cwd = path.parent.resolve(), Path.cwd()
+    plain, paths = doc.get("vars") or {}, doc.get("paths") or {}
+    if not isinstance(plain, dict) or not isinstance(paths, dict):
+        raise UsageError(f"{path}: 'vars' and 'paths' must be mappings (NAME: value)")
+    if set(plain) & set(paths):
+        raise UsageError(f"{path}: {', '.join(sorted(set(plain) & set(paths)))} in both 'vars' and 'paths'")
+    variables = {"HERE": str(here), "CWD": str(cwd), **{k: str(v) for k, v in plain.items()},
+                 **{k: _absolute(str(v), here) for k, v in paths.items()}}
+    outside = {k: os.environ[k] for k in variables if k in os.environ and k not in ("HERE", "CWD")}
+    outside.update({k: str(v) for k, v in (overrides or {}).items()})
+    variables.update({k: _absolute(v, cwd) if k in paths else v for k, v in outside.items()})
 
     def sub(x):
         if isinstance(x, str):
@@ -73,12 +88,21 @@ def load(path, overrides: dict | None = None) -> dict:
         if not isinstance(st, dict) or ("hodata" in st) == ("python" in st):
             raise UsageError(f"{path}: stage {i + 1} needs exactly one of 'hodata' or 'python' (an argument list)")
         stages.append(sub(st))
-    return {"name": doc.get("name", path.stem), "vars": variables, "stages": stages, "path": path}
+    return {"name": doc.get("name", path.stem), "vars": variables, "stages": stages, "path": path, "here": here}
 
 
-def is_done(stage: dict) -> bool:
+def _absolute(value: str, base: Path) -> str:
+    """``value`` as an absolute path against ``base``; empty values and URLs stay as they are."""
+    if not value or "://" in value:
+        return value
+    p = Path(value).expanduser()
+    return str(p if p.is_absolute() else base / p)
+
+
+def is_done(stage: dict, here: Path | None = None) -> bool:
+    """Every ``done_when`` path exists (relative ones under ``here``, the recipe's folder)."""
     marks = stage.get("done_when") or []
-    return bool(marks) and all(Path(m).exists() for m in marks)
+    return bool(marks) and all((Path(here or ".") / m).exists() for m in marks)
 
 
 def run(path, overrides: dict | None = None, dry_run: bool = False, only: list[str] | None = None) -> int:
@@ -89,7 +113,7 @@ def run(path, overrides: dict | None = None, dry_run: bool = False, only: list[s
         name = st.get("name", f"stage {i}")
         if only and name not in only:
             continue
-        if is_done(st):
+        if is_done(st, p["here"]):
             print(f"[pipeline] {i}. {name}: done, skipped")
             continue
         argv = ([sys.executable, "-m", "hodata"] + [str(a) for a in st["hodata"]] if "hodata" in st
@@ -100,7 +124,7 @@ def run(path, overrides: dict | None = None, dry_run: bool = False, only: list[s
             pending += 1
             continue
         t = time.time()
-        rc = subprocess.call(argv, cwd=st.get("cwd"))
+        rc = subprocess.call(argv, cwd=p["here"] / st.get("cwd", "."))
         if rc != 0:
             print(f"[pipeline] {i}. {name}: failed with exit code {rc}; fix it and rerun (finished stages are skipped)")
             return rc

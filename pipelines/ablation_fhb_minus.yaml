@@ -6,8 +6,8 @@
 #       --set FHB=/data/FHB --set OBMAN=/data/obman --set SHAPENET=/data/ShapeNetCore.v2 --set OUT=/data/hodata \
 #       --set RESNET18=/data/resnet18-f37072fd.pth
 name: ablation-fhb-minus
-vars: {VARIANT: p2, MODEL: "{}", RESNET18: "", FHB: /data/FHB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2,
-       OUT: /data/hodata, WORKERS: "8"}
+vars: {VARIANT: p2, MODEL: "{}", WORKERS: "8"}
+paths: {RESNET18: "", FHB: /data/FHB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata}
 stages:
   - name: convert obman train
     hodata: [convert, --dataset, obman, --root, "${OBMAN}", --shapenet-root, "${SHAPENET}", --split, train, --out, "${OUT}/obman-train", --workers, "${WORKERS}"]

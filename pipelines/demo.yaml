@@ -1,7 +1,8 @@
 # The embedded default job on generated data: generate → convert → verify → stats → inspect →
 # pretrain (ObMan) → fine-tune (DexYCB⁻) → evaluate. Run by `hodata demo` (bash scripts/demo.sh).
 name: demo
-vars: {OUT: demo_out, WORKERS: "2"}
+vars: {WORKERS: "2"}
+paths: {OUT: ../demo_out}
 stages:
   - name: generate a DexYCB tree
     hodata: [generate, dexycb, --out, "${OUT}/DexYCB", --frames, "1"]

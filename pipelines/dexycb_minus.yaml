@@ -2,7 +2,8 @@
 #   hodata pipeline run pipelines/dexycb_minus.yaml --set DEXYCB=/data/DexYCB --set OBMAN=/data/obman \
 #       --set SHAPENET=/data/ShapeNetCore.v2 --set OUT=/data/hodata --set RESNET18=/data/resnet18-f37072fd.pth
 name: dexycb-minus
-vars: {RESNET18: "", DEXYCB: /data/DexYCB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata, WORKERS: "8"}
+vars: {WORKERS: "8"}
+paths: {RESNET18: "", DEXYCB: /data/DexYCB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata}
 stages:
   - name: convert obman train
     hodata: [convert, --dataset, obman, --root, "${OBMAN}", --shapenet-root, "${SHAPENET}", --split, train, --out, "${OUT}/obman-train", --workers, "${WORKERS}"]

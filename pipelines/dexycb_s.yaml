@@ -1,7 +1,8 @@
 # Real data: ObMan pretraining, fine-tuning and evaluation on an official DexYCB setup S0–S3
 # (--set SETUP=s1 for unseen subjects, ...). Writes the toolkit's result file and scores it.
 name: dexycb-setup
-vars: {RESNET18: "", DEXYCB: /data/DexYCB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata, SETUP: s0, WORKERS: "8"}
+vars: {SETUP: s0, WORKERS: "8"}
+paths: {RESNET18: "", DEXYCB: /data/DexYCB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata}
 stages:
   - name: convert obman train
     hodata: [convert, --dataset, obman, --root, "${OBMAN}", --shapenet-root, "${SHAPENET}", --split, train, --out, "${OUT}/obman-train", --workers, "${WORKERS}"]

@@ -1,6 +1,7 @@
 # Real data: ObMan pretraining, fine-tuning and evaluation on FHB (minus presets).
 name: fhb_minus
-vars: {RESNET18: "", FHB: /data/FHB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata, WORKERS: "8"}
+vars: {WORKERS: "8"}
+paths: {RESNET18: "", FHB: /data/FHB, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata}
 stages:
   - name: convert obman train
     hodata: [convert, --dataset, obman, --root, "${OBMAN}", --shapenet-root, "${SHAPENET}", --split, train, --out, "${OUT}/obman-train", --workers, "${WORKERS}"]

@@ -1,7 +1,8 @@
 # Real data: ObMan pretraining (see dexycb_minus.yaml for its stages), fine-tuning on HO-3D v2,
 # predictions for the challenge (pred.json) on the official evaluation split.
 name: ho3d
-vars: {RESNET18: "", HO3D: /data/HO3D_v2, YCB_MODELS: /data/HO3D_v2/models, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata, WORKERS: "8"}
+vars: {WORKERS: "8"}
+paths: {RESNET18: "", HO3D: /data/HO3D_v2, YCB_MODELS: /data/HO3D_v2/models, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata}
 stages:
   - name: convert obman train
     hodata: [convert, --dataset, obman, --root, "${OBMAN}", --shapenet-root, "${SHAPENET}", --split, train, --out, "${OUT}/obman-train", --workers, "${WORKERS}"]

@@ -2,7 +2,8 @@
 # (pred.json, CodaLab competition 4393) on the official v3 evaluation split. v2 and v3 outputs are
 # kept apart (the loader and `hodata eval ho3d` refuse to mix them).
 name: ho3d_v3
-vars: {RESNET18: "", HO3D: /data/HO3D_v3, YCB_MODELS: /data/HO3D_v3/models, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata, WORKERS: "8"}
+vars: {WORKERS: "8"}
+paths: {RESNET18: "", HO3D: /data/HO3D_v3, YCB_MODELS: /data/HO3D_v3/models, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata}
 stages:
   - name: convert obman train
     hodata: [convert, --dataset, obman, --root, "${OBMAN}", --shapenet-root, "${SHAPENET}", --split, train, --out, "${OUT}/obman-train", --workers, "${WORKERS}"]

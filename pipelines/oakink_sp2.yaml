@@ -5,8 +5,8 @@
 # SP0 (views) or SP1 (subjects): --set SPLIT=sp0 or sp1. OakInk's 100 objects fall in 32 categories
 # (the associative loss's O).
 name: oakink-sp2
-vars: {RESNET18: "", OAKINK: /data/OakInk, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata,
-       WORKERS: "8", SPLIT: sp2}
+vars: {WORKERS: "8", SPLIT: sp2}
+paths: {RESNET18: "", OAKINK: /data/OakInk, OBMAN: /data/obman, SHAPENET: /data/ShapeNetCore.v2, OUT: /data/hodata}
 stages:
   - name: convert obman train
     hodata: [convert, --dataset, obman, --root, "${OBMAN}", --shapenet-root, "${SHAPENET}", --split, train, --out, "${OUT}/obman-train", --workers, "${WORKERS}"]

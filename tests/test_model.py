@@ -163,6 +163,32 @@ def test_pipeline_runner_skips_done_stages(tmp_path):
     assert "NOPE" in run_hodata("pipeline", "run", bad, check=2).stderr
 
 
+
+def test_recipe_paths_resolve_against_the_recipe_folder(tmp_path, monkeypatch):
+    """A recipe's relative paths mean its own folder from wherever it runs; a 'paths:' variable
+    given with --set is relative to the folder it was typed in; 'vars:' are substituted as written."""
+    from hodata import pipeline
+
+    recipes, elsewhere = tmp_path / "recipes", tmp_path / "elsewhere"
+    recipes.mkdir(), elsewhere.mkdir()
+    write = "import pathlib, sys; pathlib.Path(sys.argv[1]).mkdir(parents=True); pathlib.Path(sys.argv[1], 'f').write_text(sys.argv[2])"
+    (recipes / "r.yaml").write_text(yaml.safe_dump({"vars": {"TAG": "t1"}, "paths": {"OUT": "out", "EMPTY": ""}, "stages": [
+        {"name": "a", "python": ["-c", write, "${OUT}/a", "${TAG}${EMPTY}"], "done_when": ["${OUT}/a/f"]},
+        {"name": "b", "python": ["-c", write, "literal/b", "${CWD}"], "done_when": ["literal/b/f"]}]}))
+    monkeypatch.chdir(elsewhere)
+    assert pipeline.run("../recipes/r.yaml") == 0
+    assert (recipes / "out" / "a" / "f").read_text() == "t1"          # the default, under the recipe's folder
+    assert (recipes / "literal" / "b" / "f").read_text() == str(elsewhere)  # the stage ran there; CWD is ours
+    assert not any(elsewhere.iterdir())
+    assert pipeline.run("../recipes/r.yaml") == 0                      # done_when is read there too: no rerun
+    assert pipeline.run("../recipes/r.yaml", {"OUT": "mine", "TAG": "x/y"}, only=["a"]) == 0
+    assert (elsewhere / "mine" / "a" / "f").read_text() == "x/y"       # --set path: ours; --set var: as written
+    monkeypatch.setenv("OUT", "env")
+    assert pipeline.load("../recipes/r.yaml")["vars"]["OUT"] == str(elsewhere / "env")
+    (recipes / "bad.yaml").write_text("vars: {A: 1}\npaths: {A: x}\nstages: []\n")
+    with pytest.raises(Exception, match="both"):
+        pipeline.load(recipes / "bad.yaml")
+
 def _ddp_train(rank, world, port, cfg):
     import os
 
