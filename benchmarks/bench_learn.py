@@ -139,7 +139,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     data = make_data(work, a.train_samples, a.heldout_samples, a.finetune)
     print(f"data ready in {time.perf_counter() - t0:.0f} s: {work}", flush=True)
-    variants = {"model": {}, "none": {"exchange": "none"}, "P1": {"iterations": 1}}
+    variants = {"model": {}, "none": {"exchange": "none"}, "P1": {"iterations": 1},
+                "attached": {"detach_meshes": False}}
     results = {"steps": steps, "seeds": a.seeds, "recipe": str(RECIPE.relative_to(ROOT))}
     for seed in a.seeds:
         for name in a.variants.split(","):

@@ -64,13 +64,21 @@ class ModelConfig:
     # Where a message goes: "current" (r^{t+1} = r^t + γφ^t, each iteration building on the last)
     # or "encoder" (every message added to the encoder's r^0).
     message_into: str = "current"
-    feature_size: int = 512          # size of r (ResNet-18 pooled feature)
+    # A branch's graph convolution reads the mesh the other branch decoded, but its gradient does
+    # not flow back into that mesh (true, default): the object loss then cannot bend the hand
+    # estimator toward meshes that inform the object rather than fit the hand, nor the reverse.
+    # false lets the gradient through (the first implementation; measured to raise the held-out
+    # hand error in every seed, model/README.md).
+    detach_meshes: bool = True
+    feature_size: int = 512          # size of r: ResNet-18's pooled feature, so 512 is the only value
     mano_hidden: tuple = (1024, 256)
     # How the hand estimator regresses MANO's global rotation: "axis_angle" (3 values, fed to
     # MANO as its global pose — the paper's 3 + 45 + 10) or "6d" (a continuous 6-D rotation
     # applied about the root; axis-angle wraps at π, which regression handles badly).
     global_rotation: str = "axis_angle"
-    atlas_points: int = 642          # icosphere subdivision 3: 642 vertices, 1280 faces
+    # AtlasNet template vertices: an icosphere, 10·4^k + 2 vertices at subdivision k (12, 42, 162,
+    # 642 = the paper's, 2562); the object graph convolution runs over them
+    atlas_points: int = 642
     atlas_scale: float = 0.2         # AtlasNet output x 0.2 m (obman_train: x 200 mm)
     object_classes: int = 8          # O of the associative loss (8 ObMan categories, 20 DexYCB, ...)
     # Associative loss on Φ_i = [φ_hand; φ_obj] scaled to unit length: M = ΦΦᵀ / τ. Raw dot
@@ -90,6 +98,18 @@ class ModelConfig:
     loss_weights: dict = field(default_factory=lambda: {"hand_verts": 1.0, "hand_joints": 1.0, "object": 1.0,
                                                           "asso": 1000.0})
     mano_tips: str = "manopth"       # fingertip vertex set of the MANO layer ("ho3d_v2" for HO-3D)
+
+    def __post_init__(self):
+        if self.feature_size != 512:
+            raise ValueError(f"model.feature_size {self.feature_size}: must be 512, the size of ResNet-18's pooled "
+                             "feature that both branches start from")
+        icosphere_sizes = [10 * 4 ** k + 2 for k in range(6)]
+        if self.atlas_points not in icosphere_sizes:
+            raise ValueError(f"model.atlas_points {self.atlas_points}: an icosphere has one of "
+                             f"{', '.join(map(str, icosphere_sizes))} vertices")
+
+    def atlas_subdivisions(self) -> int:
+        return [10 * 4 ** k + 2 for k in range(6)].index(self.atlas_points)
 
     def exchange_kind(self) -> str:
         if self.exchange not in EXCHANGES:

@@ -18,10 +18,11 @@ def _masked_mean(per_sample: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def hand_losses(pred: dict, batch: Batch) -> dict:
+    # in float32 whatever the forward pass ran in (amp: its outputs can be bfloat16 / float16)
     gt_j = batch["joints3d_rel"] * MM
-    j = ((pred["joints"] * MM - gt_j) ** 2).sum(-1).mean(-1)
+    j = ((pred["joints"].float() * MM - gt_j) ** 2).sum(-1).mean(-1)
     gt_v = (batch["hand_verts"] - batch["root3d"][:, None]) * MM
-    v = ((pred["verts"] * MM - gt_v) ** 2).sum(-1).mean(-1)
+    v = ((pred["verts"].float() * MM - gt_v) ** 2).sum(-1).mean(-1)
     return {"hand_joints": _masked_mean(j, batch["has_hand3d"]),
             "hand_verts": _masked_mean(v, batch["has_hand_verts"] * batch["has_root3d"])}
 
@@ -34,7 +35,7 @@ def chamfer_squared(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def object_loss(pred: dict, batch: Batch) -> torch.Tensor:
     gt = (batch["obj_points"] - batch["root3d"][:, None]) * MM
-    c = chamfer_squared(pred["verts"] * MM, gt)
+    c = chamfer_squared(pred["verts"].float() * MM, gt)  # float32, also under amp
     return _masked_mean(c, batch["has_obj_points"] * batch["has_root3d"])
 
 
@@ -45,7 +46,7 @@ def association_matrix(phi_hand: torch.Tensor, phi_obj: torch.Tensor, temperatur
     With a ``temperature`` τ, Φ is scaled to unit length and M divided by τ, so M lies in
     [−1/τ, 1/τ] (P stays informative); ``None`` uses raw dot products (the literal form, which
     saturates), optionally divided by sqrt(d) (``scaled``)."""
-    phi = torch.cat([phi_hand, phi_obj], dim=1)
+    phi = torch.cat([phi_hand, phi_obj], dim=1).float()
     if temperature is not None:
         phi = torch.nn.functional.normalize(phi, dim=1)
         return torch.softmax(phi @ phi.T / temperature, dim=1)

@@ -63,13 +63,13 @@ def rotation_6d(x: torch.Tensor) -> torch.Tensor:
 
 
 class ObjectDecoder(nn.Module):
-    """AtlasNet on the 642-vertex icosphere: per template point concat(xyz, feature) through a
+    """AtlasNet on the icosphere (642 vertices by default, ``atlas_points``): per template point concat(xyz, feature) through a
     1x1-conv MLP 515 -> 515 -> 257 -> 128 -> 3 (BN + ReLU on the first three), x atlas_scale,
     then a predicted scale and translation (root-relative)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        v, f = icosphere(3)
+        v, f = icosphere(cfg.atlas_subdivisions())
         self.register_buffer("template", torch.as_tensor(v, dtype=torch.float32).T.contiguous())  # (3, 642)
         self.register_buffer("faces", torch.as_tensor(f))
         c = cfg.feature_size + 3
@@ -177,11 +177,12 @@ class CollaborativeNet(nn.Module):
             return {"hand": self.hme(r_h), "obj": self.ome(r_o), "phi_hand": phi_hand, "phi_obj": phi_obj}
         hand = self.hme(r_hand)
         h_hand = h_obj = None
+        read = (lambda v: v.detach()) if cfg.detach_meshes else (lambda v: v)
         for _ in range(cfg.iterations):
-            phi_hand, h_hand = self.gconv_hand(hand["verts"], h_hand)          # a. over the hand's own vertices
+            phi_hand, h_hand = self.gconv_hand(read(hand["verts"]), h_hand)    # a. over the hand's own vertices
             r_o = (r_o if current else r_obj0) + self.gate_hand * phi_hand     # b
             obj = self.ome(r_o)                                                 # c
-            phi_obj, h_obj = self.gconv_obj(obj["verts"], h_obj)               # d
+            phi_obj, h_obj = self.gconv_obj(read(obj["verts"]), h_obj)         # d
             r_h = (r_h if current else r_hand) + self.gate_obj * phi_obj       # e
             hand = self.hme(r_h)
         return {"hand": hand, "obj": obj, "phi_hand": phi_hand, "phi_obj": phi_obj}

@@ -118,6 +118,11 @@ def check_config(cfg: dict) -> dict:
                 check_value(v, STAGE_TYPES[k], f"config stages[{i}].{k}")
     except ValueError as e:
         raise ConfigError(str(e).replace("model.", "config model.", 1) if str(e).startswith("model.") else str(e)) from None
+    if cfg.get("device") is not None:
+        try:
+            torch.device(cfg["device"])
+        except RuntimeError:
+            raise ConfigError(f"config device {cfg['device']!r}: not a torch device (cpu, cuda, cuda:1, mps ...)") from None
     if cfg.get("amp") not in AMP_DTYPES:
         raise ConfigError(f"config amp {cfg.get('amp')!r}: expected null, bf16 or fp16")
     for k in REQUIRED:
