@@ -24,8 +24,10 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action):
         text = action.help or ""
         d = action.default
+        # a flag that takes no value has no default worth printing (an --overwrite that stores
+        # False into resume would read "default: True")
         if ("default" in text or d is None or d is False or d == [] or d is argparse.SUPPRESS
-                or not (action.option_strings or action.nargs in ("?", "*"))):
+                or action.nargs == 0 or not (action.option_strings or action.nargs in ("?", "*"))):
             return text
         return text + " (default: %(default)s)"
 

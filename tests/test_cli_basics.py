@@ -60,8 +60,11 @@ def test_every_argument_is_documented_with_its_default():
             if isinstance(a, argparse._HelpAction):
                 continue
             assert a.help, f"{name} {a.dest}: no help"
-            if a.option_strings and a.default not in (None, False, [], argparse.SUPPRESS):
-                assert "default" in sp._get_formatter()._get_help_string(a), f"{name} {a.dest}"
+            shown = sp._get_formatter()._get_help_string(a)
+            if a.option_strings and a.nargs != 0 and a.default not in (None, False, [], argparse.SUPPRESS):
+                assert "default" in shown, f"{name} {a.dest}"
+            if a.nargs == 0 and "(default" in shown:  # a flag's "default" is the other flag's, e.g. --overwrite
+                assert a.default is True and "(default)" in shown and "%(default)s" not in shown, f"{name} {a.dest}"
         assert name == "presets" or "examples:" in text or name in ("card", "demo"), name
     gen = subs["generate"].format_help()
     from hodata.synthetic import GENERATORS

@@ -268,3 +268,17 @@ def test_bad_roots_and_list_files_exit_2(ho3d, tmp_path):
     p = _convert(root, "trainval", tmp_path / "o3", check=2)
     assert "trainval" in one_line_error(p)
     assert _convert(root, "evaluation", tmp_path / "o4", check=0).returncode == 0
+
+
+def test_ycb_models_elsewhere_are_found_with_the_option(ho3d, eval_out, tmp_path):
+    import shutil
+
+    root = tmp_path / "HO3D_v2"
+    shutil.copytree(ho3d.root, root)
+    shutil.move(root / "models", tmp_path / "ycb")
+    without = _convert(root, "evaluation", tmp_path / "a", check=None)
+    _convert(root, "evaluation", tmp_path / "b", "--ycb-models", tmp_path / "ycb")
+    assert json.loads((tmp_path / "b" / "manifest.json").read_text())["options"]["options"]["ycb_models"] == str(tmp_path / "ycb")
+    a, b = np.load(eval_out / "objects.npz"), np.load(tmp_path / "b" / "objects.npz")
+    assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k]) for k in a.files)
+    assert without.returncode != 0 or json.loads((tmp_path / "a" / "manifest.json").read_text())["counts"]["written"] == 0

@@ -236,7 +236,11 @@ def test_a_rerun_says_it_resumed_the_earlier_plan_and_overwrite_replans(tmp_path
     more = gen_obman.generate(tmp_path / "obman", tmp_path / "sn", {"train": 9, "val": 1, "test": 1}, seed=3)
     n_meta = len(list((tmp_path / "obman" / "train" / "meta").glob("*.pkl")))
     assert n_meta > 4 and len(more.ids["train"]) == 9
-    again = _convert(g, "train", out).stdout
-    assert "train: 4 samples" in again and "resumed the plan of 0 shard(s) to go of 1" in again, again
+    for flag in ((), ("--resume",)):  # --resume is the default, said explicitly
+        again = _convert(g, "train", out, *flag).stdout
+        assert "train: 4 samples" in again and "resumed the plan of 0 shard(s) to go of 1" in again, again
     fresh = _convert(g, "train", out, "--overwrite").stdout
     assert f"train: {n_meta} samples" in fresh and "resumed the plan" not in fresh, fresh
+    fresh = _convert(g, "train", tmp_path / "out2", "--no-resume").stdout  # --overwrite's other spelling
+    assert f"train: {n_meta} samples" in fresh and "resumed the plan" not in fresh, fresh
+    assert "not allowed with" in _convert(g, "train", out, "--resume", "--overwrite", check=2).stderr

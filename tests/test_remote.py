@@ -125,6 +125,20 @@ def test_a_permanently_missing_shard_is_skipped_in_training(s0_val, server, tmp_
     assert not any(k for b in batches for k in b["key"] if k in {"x"})
 
 
+def test_the_loader_passes_its_cache_folder_and_limit_to_the_cache(s0_val, server, tmp_path):
+    pytest.importorskip("torch")
+    from hodata.stream import LoaderConfig, make_loader
+
+    _, url = _served(s0_val, server)
+    base = dict(batch_size=8, num_workers=0, crop_size=32, object_points=4)
+    loader = make_loader(LoaderConfig(dirs=[url], mode="eval", cache_dir=str(tmp_path / "c"), cache_bytes=12345, **base))
+    cache = loader.outputs[0].cache
+    assert cache.max_bytes == 12345 and cache.dir == tmp_path / "c"
+    # 0 in train mode with replacement sampling: streamed, no cache at all
+    streamed = make_loader(LoaderConfig(dirs=[url], mode="train", cache_dir=str(tmp_path / "c"), cache_bytes=0,
+                                        sampling="replacement", epoch_batches=1, shuffle_buffer=8, **base))
+    assert all(o.cache is None for o in streamed.outputs)
+
 def test_cache_fills_atomically_and_evicts_least_recently_used(server, tmp_path):
     import os
     import time

@@ -1,0 +1,64 @@
+"""Loader options that shape the crop do what they say, against the crop geometry computed by
+hand: side = crop_scale x the hand box's longer side, times the augmentation's scale factor
+N(1, scale_sigma) clipped to scale_clip; the crop's focal length is fx x crop_size / side."""
+
+import cv2
+import numpy as np
+import pytest
+
+from hodata import schema
+from hodata.crops import crop_transform
+from hodata.stream import LoaderConfig
+
+FX, FY = 600.0, 590.0
+BOX = (100.0, 120.0, 180.0, 170.0)  # 80 x 50 px: the longer side is 80
+
+
+def _sample():
+    K = np.array([[FX, 0, 320.0], [0, FY, 240.0], [0, 0, 1]])
+    j3 = np.random.default_rng(0).normal(0, 0.03, (21, 3)) + [0.0, 0.0, 0.5]
+    image = cv2.imencode(".png", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
+    return schema.make_sample(key="t_0", dataset="t", image=image, ids={}, side="right",
+                              arrays={"intrinsics": K, "joints3d": j3, "hand_bbox": np.array(BOX)})
+
+
+def _side(cfg, rng):
+    _, _, K = crop_transform(_sample(), cfg, rng)
+    assert K[1, 1] / K[0, 0] == pytest.approx(FY / FX)
+    return cfg.crop_size * FX / K[0, 0]
+
+
+@pytest.mark.parametrize("scale", [1.5, 2.2, 3.0])
+def test_crop_scale_sets_the_side_from_the_longer_box_side(scale):
+    assert _side(LoaderConfig(dirs=[], crop_scale=scale, crop_size=128), None) == pytest.approx(scale * 80)
+
+
+def test_scale_sigma_and_scale_clip_set_the_augmentation_scale():
+    base = dict(dirs=[], crop_size=64, rotation=0.0, center_jitter=0.0)
+    sides = [_side(LoaderConfig(**base, scale_sigma=0.0), np.random.default_rng(i)) for i in range(5)]
+    assert sides == pytest.approx([2.2 * 80] * 5)                       # no spread: always 1
+    pinned = [_side(LoaderConfig(**base, scale_clip=(1.25, 1.25)), np.random.default_rng(i)) for i in range(5)]
+    assert pinned == pytest.approx([1.25 * 2.2 * 80] * 5)              # clipped to one value
+    draws = np.array([_side(LoaderConfig(**base, scale_sigma=0.1, scale_clip=(0.0, 9.0)), np.random.default_rng(i))
+                      for i in range(400)]) / (2.2 * 80)
+    # N(1, 0.1) unclipped: the mean within 4 standard errors, the spread within 15 %
+    assert abs(draws.mean() - 1.0) < 4 * 0.1 / 20 and 0.085 < draws.std() < 0.115
+    wide = np.array([_side(LoaderConfig(**base, scale_sigma=0.3), np.random.default_rng(i)) for i in range(400)])
+    assert wide.min() == pytest.approx(0.7 * 176) and wide.max() == pytest.approx(1.3 * 176)  # the default clip
+
+
+def test_color_jitter_changes_the_colours_and_nothing_else():
+    from hodata.crops import process
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (480, 640, 3)).astype(np.uint8)
+    sample = _sample()
+    sample.image = cv2.imencode(".png", img)[1].tobytes()
+    out = {}
+    for jitter in ((), (0.5, 0.5, 0.5, 0.15)):
+        cfg = LoaderConfig(dirs=[], color_jitter=jitter, crop_size=64)
+        out[jitter] = process(sample, None, cfg, np.random.default_rng(3), np.random.default_rng(1))
+    plain, jit = out[()], out[(0.5, 0.5, 0.5, 0.15)]
+    for k in ("K", "joints3d", "crop_rotation"):
+        np.testing.assert_array_equal(plain[k], jit[k])  # the same geometric draws
+    assert np.abs(plain["image"].astype(int) - jit["image"].astype(int)).mean() > 5
