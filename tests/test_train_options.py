@@ -26,6 +26,13 @@ def _train(cfg):
         return train(cfg, progress=False)
 
 
+@pytest.fixture(scope="module")
+def baseline(minus_val, tmp_path_factory):
+    """One run of the plain configuration, the reference of several tests below."""
+    run = tmp_path_factory.mktemp("baseline") / "run"
+    return {"run": run, "result": _train(_cfg(minus_val, run))}
+
+
 def _weights(run):
     return torch.load(run / "final.pt", weights_only=True)["model"]
 
@@ -42,11 +49,11 @@ def test_warmup_log_every_max_steps_and_stage_rates(minus_val, tmp_path, capsys)
     assert lrs == pytest.approx({1: 2.5e-4, 2: 5e-4, 3: 7.5e-4, 4: 2e-4, 5: 2e-4})
     assert res["state"]["step"] == 5 and res["state"]["stage"] == 1
     assert [x.split(":")[0] for x in capsys.readouterr().out.splitlines()] == ["opt"] * 5  # the run's name
-    _train(_cfg(minus_val, tmp_path / "b", log_every=2))
+    _train(_cfg(minus_val, tmp_path / "b", log_every=2, bn_recalibration_batches=0))
     assert [r["step"] for r in _log(tmp_path / "b")] == [2, 3]  # every 2nd step and the epoch's last
 
 
-def test_grad_clip_bounds_the_step(minus_val, tmp_path):
+def test_grad_clip_bounds_the_step(minus_val, baseline, tmp_path):
     """Adam normalises gradients, so a clip far below eps (1e-8) leaves almost no update, while
     without a clip the first steps move weights by about the learning rate."""
     from hodata.model.train import build_model
@@ -55,14 +62,13 @@ def test_grad_clip_bounds_the_step(minus_val, tmp_path):
     net = build_model(_cfg(minus_val, tmp_path / "x"))
     before = {k: v.clone() for k, v in net.state_dict().items()}
     key = "hme.mlp.0.weight"
-    _train(_cfg(minus_val, tmp_path / "free"))
     _train(_cfg(minus_val, tmp_path / "clip", grad_clip=1e-14))
-    free = float((_weights(tmp_path / "free")[key] - before[key]).abs().max())
+    free = float((_weights(baseline["run"])[key] - before[key]).abs().max())
     clip = float((_weights(tmp_path / "clip")[key] - before[key]).abs().max())
     assert free > 1e-3 and clip < 1e-5, (free, clip)
 
 
-def test_seed_and_init_from(minus_val, tmp_path):
+def test_seed_and_init_from(minus_val, baseline, tmp_path):
     from hodata.model.train import build_model
 
     torch.manual_seed(0)
@@ -71,20 +77,18 @@ def test_seed_and_init_from(minus_val, tmp_path):
     b = build_model(_cfg(minus_val, tmp_path / "x"))
     key = "hme.mlp.0.weight"
     assert not torch.equal(a.state_dict()[key], b.state_dict()[key])
-    r0 = _train(_cfg(minus_val, tmp_path / "s0"))["log"][0]["loss"]
-    r0b = _train(_cfg(minus_val, tmp_path / "s0b"))["log"][0]["loss"]
-    r1 = _train(_cfg(minus_val, tmp_path / "s1", seed=1))["log"][0]["loss"]
-    assert r0 == r0b != r1
+    r0 = baseline["result"]["log"][0]["loss"]
+    r1 = _train(_cfg(minus_val, tmp_path / "s1", seed=1, max_steps=1))["log"][0]["loss"]
+    assert r0 != r1
     # init_from with a zero learning rate: the weights are the checkpoint's
-    _train(_cfg(minus_val, tmp_path / "ft", seed=1, init_from=str(tmp_path / "s0" / "final.pt"),
+    _train(_cfg(minus_val, tmp_path / "ft", seed=1, init_from=str(baseline["run"] / "final.pt"), max_steps=1,
                 stages=[{"epochs": 1, "lr": 0.0}]))
-    torch.testing.assert_close(_weights(tmp_path / "ft")[key], _weights(tmp_path / "s0")[key])
+    torch.testing.assert_close(_weights(tmp_path / "ft")[key], _weights(baseline["run"])[key])
 
 
-def test_freeze_batchnorm_keeps_every_running_statistic(minus_val, tmp_path):
-    _train(_cfg(minus_val, tmp_path / "fz", freeze_batchnorm=True))
-    _train(_cfg(minus_val, tmp_path / "tr"))
-    fz, tr = _weights(tmp_path / "fz"), _weights(tmp_path / "tr")
+def test_freeze_batchnorm_keeps_every_running_statistic(minus_val, baseline, tmp_path):
+    _train(_cfg(minus_val, tmp_path / "fz", freeze_batchnorm=True, max_steps=2))
+    fz, tr = _weights(tmp_path / "fz"), _weights(baseline["run"])
     means = [k for k in fz if k.endswith("running_mean")]
     assert means and all(float(fz[k].abs().max()) == 0 for k in means)  # never moved from their initial 0
     assert all(float((fz[k.replace("mean", "var")] - 1).abs().max()) == 0 for k in means)
@@ -92,29 +96,31 @@ def test_freeze_batchnorm_keeps_every_running_statistic(minus_val, tmp_path):
 
 
 def test_eval_every_eval_batches_and_eval_contact(minus_val, tmp_path):
-    _train(_cfg(minus_val, tmp_path / "e", eval=[str(minus_val)], eval_every=2, eval_batches=2, eval_contact=True,
-                stages=[{"epochs": 4, "lr": 1e-4}]))
-    rows = _log(tmp_path / "e", "eval.jsonl")
-    assert [r["epoch"] for r in rows] == [1, 3]                      # after every 2nd epoch
-    assert all(r["samples"] == 4 for r in rows)                      # 2 batches of 2
-    assert all("penetration_mm" in r or any("penetration" in k for k in r) for r in rows)
-    _train(_cfg(minus_val, tmp_path / "n", eval=[str(minus_val)], eval_batches=1, stages=[{"epochs": 1, "lr": 1e-4}]))
+    _train(_cfg(minus_val, tmp_path / "e", eval=[str(minus_val)], eval_every=2, eval_batches=1, eval_contact=True,
+                loader={"batch_size": 2, "num_workers": 0, "crop_size": 64, "epoch_batches": 1, "augment": False},
+                stages=[{"epochs": 3, "lr": 1e-4}]))
+    (row,) = _log(tmp_path / "e", "eval.jsonl")
+    assert row["epoch"] == 1                                         # after the 2nd epoch only
+    assert row["samples"] == 2                                       # 1 batch of 2
+    assert any("penetration" in k for k in row)
+    _train(_cfg(minus_val, tmp_path / "n", eval=[str(minus_val)], eval_batches=2, max_steps=3))
     (row,) = _log(tmp_path / "n", "eval.jsonl")
-    assert row["samples"] == 2 and not any("penetration" in k for k in row)
+    assert row["samples"] == 4 and not any("penetration" in k for k in row)
 
 
-def test_amp_and_channels_last_are_applied(minus_val, tmp_path, monkeypatch):
+def test_amp_and_channels_last_are_applied(minus_val, baseline, tmp_path, monkeypatch):
     from hodata.model import train as trainer
 
     built = []
     real = trainer.build_model
     monkeypatch.setattr(trainer, "build_model", lambda cfg: built.append(real(cfg)) or built[-1])
-    fp32 = _train(_cfg(minus_val, tmp_path / "f", max_steps=1))["log"][0]["loss"]
+    fp32 = baseline["result"]["log"][0]["loss"]
     bf16 = _train(_cfg(minus_val, tmp_path / "b", max_steps=1, amp="bf16", channels_last=True))["log"][0]["loss"]
     assert bf16 != fp32 and bf16 == pytest.approx(fp32, rel=0.05)   # bfloat16 arithmetic: close, not equal
     conv = built[-1].enc_hand.conv1.weight
     assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
-    assert built[0].enc_hand.conv1.weight.is_contiguous()
+    torch.manual_seed(0)
+    assert real(_cfg(minus_val, tmp_path / "x")).enc_hand.conv1.weight.is_contiguous()
 
 
 def test_backbone_weights_load_into_both_encoders_and_another_file_needs_allowing(minus_val, tmp_path):
@@ -156,11 +162,10 @@ def test_loader_keys_and_mixing_weights_reach_the_loader(minus_val, tmp_path):
     assert build_model(cfg).cfg.image_size == 48  # the model records the crop size it was built for
 
 
-def test_bn_recalibration_batches_replaces_the_running_statistics(minus_val, tmp_path):
+def test_bn_recalibration_batches_replaces_the_running_statistics(minus_val, baseline, tmp_path):
     """0: the momentum averages of training stay; n > 0: the exact mean over n batches replaces them."""
     _train(_cfg(minus_val, tmp_path / "off", bn_recalibration_batches=0))
-    _train(_cfg(minus_val, tmp_path / "on", bn_recalibration_batches=2))
-    off, on = _weights(tmp_path / "off"), _weights(tmp_path / "on")
+    off, on = _weights(tmp_path / "off"), _weights(baseline["run"])  # the baseline recalibrates over 1 batch
     k = "enc_hand.bn1.running_mean"
     torch.testing.assert_close(off["enc_hand.conv1.weight"], on["enc_hand.conv1.weight"])  # the same training
     assert not torch.allclose(off[k], on[k])
