@@ -38,6 +38,7 @@ nav:
       - Sample schema: schema.md
       - Reading shards: reading.md
       - Statistics, pictures, cards: reports.md
+      - Browsing samples: browse.md
   - Loader:
       - Streaming into PyTorch: loader.md
       - Object storage: remote.md

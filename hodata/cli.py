@@ -229,6 +229,22 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def cmd_browse(args) -> int:
+    from hodata import browse
+
+    for d in args.dirs:
+        if isinstance(d, Path) and not d.is_dir():
+            raise UsageError(f"{d}: not a directory")
+    if args.serve == (args.out is not None):
+        raise UsageError("browse needs one of --out SITE (a static site) or --serve (pages served from the shards)")
+    if args.serve:
+        browse.serve(args.dirs, port=args.port)
+        return 0
+    r = browse.build_site(args.dirs, args.out, samples=args.samples)
+    print(f"[browse] {r['rows']} samples in the table, {r['views']} sample views: open {r['index']}")
+    return 0
+
+
 def cmd_card(args) -> int:
     from hodata.cards import fill_card
 
@@ -341,6 +357,20 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--seed", type=int, default=0, help="which random samples --grid draws")
     ins.add_argument("--out", required=True, type=Path, help="picture file (.png)")
     ins.set_defaults(func=cmd_inspect)
+    br = sub.add_parser("browse", help="an interactive sample browser: a static site, or served from the shards",
+                        description="A sample table (filters, sort, paging; the view in the address) and sample "
+                        "views (the image with joints, bones, hand vertices, object points, hand box and the "
+                        "loader's crop; identifiers, tags and arrays). --out writes a static site that works "
+                        "offline from file://; --serve reads every sample from its shard on demand.",
+                        epilog="examples:\n  hodata browse /tmp/s0-train /tmp/minus-train --out site/   # open "
+                        "site/index.html\n  hodata browse /tmp/s0-train --serve --port 8765")
+    br.add_argument("dirs", nargs="+", type=location, help="hodata outputs (folders or object-storage URLs)")
+    br.add_argument("--out", type=Path, help="write a static site into this folder")
+    br.add_argument("--serve", action="store_true", help="serve the pages on 127.0.0.1 instead")
+    br.add_argument("--port", type=int, default=8765, help="with --serve: the port (0 picks a free one)")
+    br.add_argument("--samples", type=int, default=500,
+                    help="with --out: sample views written, spread evenly over the table (every row stays listed)")
+    br.set_defaults(func=cmd_browse)
     cd = sub.add_parser("card", help="write the dataset card with this output's generated counts block")
     cd.add_argument("dir", type=location, help="a hodata output")
     cd.add_argument("--template", type=Path, help="card template (default: data_cards/<dataset>.md)")

@@ -36,7 +36,8 @@ def test_wheel_holds_one_package_with_its_data_and_licence(wheel):
     assert {t for t in top if not t.endswith(".dist-info")} == {"hodata"}  # no top-level `model`
     for f in ("hodata/model/train.py", "hodata/model/network.py", "hodata/data_cards/dexycb.md",
               "hodata/data_cards/schema.md", "hodata/recipes/demo.yaml", "hodata/recipes/demo_train.yaml",
-              "hodata/synthetic/dexycb_sequences.json", "hodata/py.typed"):
+              "hodata/synthetic/dexycb_sequences.json", "hodata/py.typed", "hodata/browse_static/browse.js",
+              "hodata/browse_static/index.html"):
         assert f in names, f
     info = next(n for n in names if n.endswith(".dist-info/METADATA"))
     meta = zipfile.ZipFile(wheel).read(info).decode()
