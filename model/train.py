@@ -245,15 +245,21 @@ def set_train_mode(net, freeze_encoders: bool, freeze_batchnorm: bool) -> None:
 def recalibrate_batchnorm(net, batches, device, freeze_encoders: bool = False, freeze_batchnorm: bool = False,
                           autocast_dtype=None) -> int:
     """Replace the running statistics of every BatchNorm layer that trains by their exact
-    average over ``batches`` (forward passes in training mode, no gradients; "precise BN").
+    average over ``batches`` (forward passes in training mode, no gradients; "precise BN"): the
+    running mean becomes the mean of the batch means and the running variance the mean of the
+    **biased** batch variances — the ones training normalised with.
 
     Why: in eval mode BatchNorm uses running averages with momentum 0.1, i.e. mostly the last
     ~10 steps' batch statistics, computed while the weights were moving; at the small batches
     and high learning rates of short runs they lag the final weights far enough to make
-    eval-mode losses 10-100x the training ones. Recalibrating at the end of each stage and
-    before each evaluation makes eval mode score the network that was trained. Layers that are
-    frozen (``freeze_encoders`` / ``freeze_batchnorm``) keep their statistics. Returns the
-    number of batches used."""
+    eval-mode losses 10-100x the training ones. Why biased: PyTorch keeps the unbiased variance,
+    N/(N-1) times what a training step divides by, with N the values per channel in a batch —
+    only 16 in ResNet-18's last stage at 64 px and batch 4 (2 x 2 positions), where that factor
+    of 1.07 alone made a fitted network's eval-mode Chamfer 40x its train-mode one. With the
+    biased variance, eval mode on the recalibration batch computes what train mode computes.
+    Recalibrating at the end of each stage and before each evaluation makes eval mode score the
+    network that was trained. Layers that are frozen (``freeze_encoders`` /
+    ``freeze_batchnorm``) keep their statistics. Returns the number of batches used."""
     from hodata.stream import to_device
 
     layers = [m for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
@@ -261,12 +267,18 @@ def recalibrate_batchnorm(net, batches, device, freeze_encoders: bool = False, f
         return 0
     frozen = {id(m) for enc in net.encoders() for m in enc.modules()} if freeze_encoders else set()
     layers = [m for m in layers if id(m) not in frozen]
-    saved = [m.momentum for m in layers]
+    sums = {id(m): [0.0, 0.0] for m in layers}  # per layer: sum of batch means, sum of biased batch variances
+
+    def record(m, inputs):
+        x = inputs[0].detach().float()
+        dims = [d for d in range(x.dim()) if d != 1]
+        var, mean = torch.var_mean(x, dim=dims, unbiased=False)
+        acc = sums[id(m)]
+        acc[0], acc[1] = acc[0] + mean, acc[1] + var
+
+    hooks = [m.register_forward_pre_hook(record) for m in layers]
     was_training = net.training
     set_train_mode(net, freeze_encoders, False)
-    for m in layers:
-        m.reset_running_stats()
-        m.momentum = None  # cumulative average over the batches
     n = 0
     try:
         with torch.no_grad():
@@ -276,9 +288,16 @@ def recalibrate_batchnorm(net, batches, device, freeze_encoders: bool = False, f
                     net(b["image"])
                 n += 1
     finally:
-        for m, mom in zip(layers, saved):
-            m.momentum = mom
+        for h in hooks:
+            h.remove()
         net.train(was_training)
+    if n:
+        with torch.no_grad():
+            for m in layers:
+                mean, var = sums[id(m)]
+                m.running_mean.copy_(mean / n)
+                m.running_var.copy_(var / n)
+                m.num_batches_tracked.fill_(n)
     return n
 
 

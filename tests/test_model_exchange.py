@@ -391,7 +391,8 @@ def test_reconstruction_losses_compare_root_relative_with_root_relative():
 def test_batchnorm_recalibration_is_the_exact_average_over_its_batches():
     """Precise BN, by hand: after recalibration over three batches a BatchNorm layer's running
     mean is the mean of the three batch means and its running variance the mean of the three
-    unbiased batch variances, whatever the statistics were before; a frozen encoder keeps its own."""
+    biased batch variances (what training normalises with), whatever the statistics were before;
+    a frozen encoder keeps its own; eval mode then reproduces train mode on a single batch."""
     from hodata.model.train import recalibrate_batchnorm
 
     class Tiny(torch.nn.Module):
@@ -419,6 +420,10 @@ def test_batchnorm_recalibration_is_the_exact_average_over_its_batches():
         x = b["image"].flatten(1)[:, :3]
         feats.append((x - 7.0) / torch.sqrt(net.enc.running_var + net.enc.eps) * 2.0 + 1.0)
     mean = torch.stack([f.mean(0) for f in feats]).mean(0)
-    var = torch.stack([f.var(0, unbiased=True) for f in feats]).mean(0)
+    var = torch.stack([f.var(0, unbiased=False) for f in feats]).mean(0)
     torch.testing.assert_close(net.head.running_mean, mean, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(net.head.running_var, var, rtol=1e-5, atol=1e-6)
+    # one batch: eval mode after recalibration computes exactly what train mode computes
+    recalibrate_batchnorm(net, batches[:1], "cpu")
+    image = batches[0]["image"]
+    torch.testing.assert_close(net.eval()(image), net.train()(image), rtol=1e-5, atol=1e-6)
