@@ -267,14 +267,17 @@ def recalibrate_batchnorm(net, batches, device, freeze_encoders: bool = False, f
         return 0
     frozen = {id(m) for enc in net.encoders() for m in enc.modules()} if freeze_encoders else set()
     layers = [m for m in layers if id(m) not in frozen]
-    sums = {id(m): [0.0, 0.0] for m in layers}  # per layer: sum of batch means, sum of biased batch variances
+    # per layer: calls, sum of batch means, sum of biased batch variances. Calls, not batches: a
+    # layer can run more than once a forward pass (the object decoder runs in every iteration
+    # of the exchange), and each call is one batch of its statistics, as in PyTorch's own average.
+    sums = {id(m): [0, 0.0, 0.0] for m in layers}
 
     def record(m, inputs):
         x = inputs[0].detach().float()
         dims = [d for d in range(x.dim()) if d != 1]
         var, mean = torch.var_mean(x, dim=dims, unbiased=False)
         acc = sums[id(m)]
-        acc[0], acc[1] = acc[0] + mean, acc[1] + var
+        acc[0], acc[1], acc[2] = acc[0] + 1, acc[1] + mean, acc[2] + var
 
     hooks = [m.register_forward_pre_hook(record) for m in layers]
     was_training = net.training
@@ -291,13 +294,13 @@ def recalibrate_batchnorm(net, batches, device, freeze_encoders: bool = False, f
         for h in hooks:
             h.remove()
         net.train(was_training)
-    if n:
-        with torch.no_grad():
-            for m in layers:
-                mean, var = sums[id(m)]
-                m.running_mean.copy_(mean / n)
-                m.running_var.copy_(var / n)
-                m.num_batches_tracked.fill_(n)
+    with torch.no_grad():
+        for m in layers:
+            calls, mean, var = sums[id(m)]
+            if calls:
+                m.running_mean.copy_(mean / calls)
+                m.running_var.copy_(var / calls)
+                m.num_batches_tracked.fill_(calls)
     return n
 
 

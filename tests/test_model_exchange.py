@@ -423,6 +423,22 @@ def test_batchnorm_recalibration_is_the_exact_average_over_its_batches():
     var = torch.stack([f.var(0, unbiased=False) for f in feats]).mean(0)
     torch.testing.assert_close(net.head.running_mean, mean, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(net.head.running_var, var, rtol=1e-5, atol=1e-6)
+    # a layer that runs twice a forward pass (as the object decoder does in every iteration of
+    # the exchange) averages over its calls, not over the batches
+    class Twice(Tiny):
+        def forward(self, image):
+            x = image.flatten(1)[:, :3]
+            return self.head(self.head(x) * 3.0)
+
+    twice = Twice()
+    recalibrate_batchnorm(twice, batches, "cpu")
+    calls = []
+    for b in batches:
+        x = b["image"].flatten(1)[:, :3]
+        first = (x - x.mean(0)) / torch.sqrt(x.var(0, unbiased=False) + twice.head.eps) * 3.0
+        calls += [x, first]
+    torch.testing.assert_close(twice.head.running_mean, torch.stack([c.mean(0) for c in calls]).mean(0))
+    torch.testing.assert_close(twice.head.running_var, torch.stack([c.var(0, unbiased=False) for c in calls]).mean(0))
     # one batch: eval mode after recalibration computes exactly what train mode computes
     recalibrate_batchnorm(net, batches[:1], "cpu")
     image = batches[0]["image"]
