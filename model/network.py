@@ -78,21 +78,50 @@ class ObjectDecoder(nn.Module):
             nn.Conv1d(c, 257, 1), nn.BatchNorm1d(257), nn.ReLU(),
             nn.Conv1d(257, 128, 1), nn.BatchNorm1d(128), nn.ReLU(),
             nn.Conv1d(128, 3, 1))
+        # BatchNorm statistics of their own for every further exchange iteration: the decoder runs
+        # once per iteration on features whose distribution differs from iteration to iteration,
+        # and one shared set of running statistics (their average) fits none of them in eval mode —
+        # measured: a fitted P = 2 network's eval-mode Chamfer 4x its train-mode one with shared
+        # statistics. Weights, scales and shifts stay shared (training is unchanged: train mode
+        # normalises with the batch's statistics either way); iteration 0 uses ``net``'s layers.
+        bns = [m for m in self.net if isinstance(m, nn.BatchNorm1d)]
+        extra = max(0, cfg.iterations - 1) if cfg.exchange_kind() not in ("none", "naive") else 0
+        self.iteration_norms = nn.ModuleList(nn.ModuleList(IterationStatistics(b) for b in bns) for _ in range(extra))
         self.trans = nn.Sequential(nn.Linear(cfg.feature_size, 256), nn.ReLU(), nn.Linear(256, 3))
         self.scale = nn.Sequential(nn.Linear(cfg.feature_size, 256), nn.ReLU(), nn.Linear(256, 1))
         nn.init.ones_(self.scale[2].bias)
         self.atlas_scale = cfg.atlas_scale
 
-    def forward(self, r):
+    def forward(self, r, iteration: int = 0):
         # The first 1x1 conv sees concat(xyz, r) with r the same at every template point, so
         # W·[xyz; r] + b = W_xyz·xyz + (W_r·r + b): the r half is computed once per sample, not
         # 642 times (the same values as the conv over the concatenation, ~2.5x less work).
         first = self.net[0]
         w = first.weight[:, :, 0]
         y = (w[:, :3] @ self.template)[None] + (r @ w[:, 3:].T + first.bias)[:, :, None]   # (B, C, 642)
-        shape = (self.net[1:](y) * self.atlas_scale).transpose(1, 2)                      # (B, 642, 3)
+        norms = iter(self.iteration_norms[iteration - 1]) if iteration > 0 else None
+        for layer in self.net[1:]:
+            y = next(norms)(y) if norms is not None and isinstance(layer, nn.BatchNorm1d) else layer(y)
+        shape = (y * self.atlas_scale).transpose(1, 2)                                      # (B, 642, 3)
         verts = self.scale(r)[:, :, None] * shape + self.trans(r)[:, None, :]
         return {"verts": verts}
+
+
+class IterationStatistics(nn.BatchNorm1d):
+    """A BatchNorm1d with running statistics of its own and the scale and shift of ``shared``
+    (another BatchNorm1d, not registered here, so its parameters are stored and trained once)."""
+
+    def __init__(self, shared: nn.BatchNorm1d):
+        super().__init__(shared.num_features, eps=shared.eps, momentum=shared.momentum, affine=False)
+        self._shared = [shared]
+
+    def forward(self, x):
+        bn = self._shared[0]
+        training = self.training
+        if training and self.momentum is not None:
+            self.num_batches_tracked.add_(1)
+        return nn.functional.batch_norm(x, self.running_mean, self.running_var, bn.weight, bn.bias,
+                                        training, self.momentum if self.momentum is not None else 0.0, self.eps)
 
 
 class EmbeddingExchange(nn.Module):
@@ -178,10 +207,10 @@ class CollaborativeNet(nn.Module):
         hand = self.hme(r_hand)
         h_hand = h_obj = None
         read = (lambda v: v.detach()) if cfg.detach_meshes else (lambda v: v)
-        for _ in range(cfg.iterations):
+        for t in range(cfg.iterations):
             phi_hand, h_hand = self.gconv_hand(read(hand["verts"]), h_hand)    # a. over the hand's own vertices
             r_o = (r_o if current else r_obj0) + self.gate_hand * phi_hand     # b
-            obj = self.ome(r_o)                                                 # c
+            obj = self.ome(r_o, iteration=t)                                    # c
             phi_obj, h_obj = self.gconv_obj(read(obj["verts"]), h_obj)         # d
             r_h = (r_h if current else r_hand) + self.gate_obj * phi_obj       # e
             hand = self.hme(r_h)

@@ -23,10 +23,9 @@ def _chromium():
 
 
 @pytest.fixture(scope="module")
-def outs(dex_tree, tmp_path_factory):
+def outs(dex_tree, minus_val, tmp_path_factory):
     d = tmp_path_factory.mktemp("browse")
-    return [convert_dexycb(dex_tree, "s0-val", d / "s0-val", "--shard-size", "40"),
-            convert_dexycb(dex_tree, "minus-val", d / "minus-val", "--shard-size", "40")]
+    return [convert_dexycb(dex_tree, "s0-val", d / "s0-val", "--shard-size", "40"), minus_val]
 
 
 @pytest.fixture(scope="module")

@@ -443,3 +443,24 @@ def test_batchnorm_recalibration_is_the_exact_average_over_its_batches():
     recalibrate_batchnorm(net, batches[:1], "cpu")
     image = batches[0]["image"]
     torch.testing.assert_close(net.eval()(image), net.train()(image), rtol=1e-5, atol=1e-6)
+
+
+def test_after_recalibration_eval_mode_computes_what_train_mode_computes(mano_right, fixed_batch):
+    """The shipped model (P = 2): recalibrated on one batch, eval mode gives train mode's outputs
+    on it — every BatchNorm layer, the object decoder's of each iteration included, has the
+    statistics that batch gave it."""
+    import copy
+
+    from hodata.model.train import recalibrate_batchnorm
+
+    torch.manual_seed(0)
+    net = CollaborativeNet(mano_right, ModelConfig(object_classes=20, exchange_gate_init=0.5))
+    with torch.no_grad():
+        net.hme.pose.weight.normal_(0.0, 1e-3)  # a hand that depends on its features
+        train_out = copy.deepcopy(net).train()(fixed_batch["image"])
+    assert len(net.ome.iteration_norms) == 1  # P = 2: one set beyond iteration 0's
+    recalibrate_batchnorm(net, [fixed_batch], "cpu")
+    with torch.no_grad():
+        eval_out = net.eval()(fixed_batch["image"])
+    for part in ("hand", "obj"):
+        torch.testing.assert_close(eval_out[part]["verts"], train_out[part]["verts"], rtol=1e-4, atol=1e-5)
