@@ -185,6 +185,20 @@ class CollaborativeNet(nn.Module):
     def encoders(self):
         return [self.enc_hand, self.enc_obj]
 
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """As nn.Module's; a checkpoint from before the object decoder kept statistics per exchange
+        iteration lacks them, and gets the shared ones it used then (its eval-mode outputs are
+        those it had)."""
+        sd = dict(state_dict)
+        shared = [f"ome.net.{i}" for i, m in enumerate(self.ome.net) if isinstance(m, nn.BatchNorm1d)]
+        for k in range(len(self.ome.iteration_norms)):
+            for j, name in enumerate(shared):
+                for buf in ("running_mean", "running_var", "num_batches_tracked"):
+                    key = f"ome.iteration_norms.{k}.{j}.{buf}"
+                    if key not in sd and f"{name}.{buf}" in sd:
+                        sd[key] = sd[f"{name}.{buf}"]
+        return super().load_state_dict(sd, strict=strict, assign=assign)
+
     def forward(self, image):
         cfg = self.cfg
         r_hand = self.enc_hand(image)

@@ -464,3 +464,13 @@ def test_after_recalibration_eval_mode_computes_what_train_mode_computes(mano_ri
         eval_out = net.eval()(fixed_batch["image"])
     for part in ("hand", "obj"):
         torch.testing.assert_close(eval_out[part]["verts"], train_out[part]["verts"], rtol=1e-4, atol=1e-5)
+
+
+def test_a_checkpoint_without_per_iteration_statistics_loads_with_the_shared_ones(mano_right):
+    torch.manual_seed(0)
+    net = CollaborativeNet(mano_right, ModelConfig(object_classes=20))
+    old = {k: v for k, v in net.state_dict().items() if "iteration_norms" not in k}
+    old["ome.net.1.running_mean"] = torch.full_like(old["ome.net.1.running_mean"], 0.25)
+    fresh = CollaborativeNet(mano_right, ModelConfig(object_classes=20))
+    fresh.load_state_dict(old)  # strict: every key there
+    assert torch.all(fresh.ome.iteration_norms[0][0].running_mean == 0.25)
