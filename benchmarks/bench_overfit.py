@@ -66,14 +66,14 @@ def scores(net, batch) -> dict:
     return {"hand_mm": round(hand, 2), "chamfer_mm2": round(obj, 1)}
 
 
-def fit(mano, batch, classes: int, seed: int, steps: int, exchange: str) -> dict:
+def fit(mano, batch, classes: int, seed: int, steps: int, exchange: str, **model) -> dict:
     from model.config import ModelConfig
     from model.losses import total_loss
     from model.network import CollaborativeNet
     from model.train import recalibrate_batchnorm
 
     torch.manual_seed(seed)
-    cfg = ModelConfig(object_classes=classes, image_size=64, exchange=exchange)
+    cfg = ModelConfig(**{"object_classes": classes, "image_size": 64, "exchange": exchange, **model})
     net = CollaborativeNet(mano, cfg).train()
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 1e-4)
     for _ in range(steps):
