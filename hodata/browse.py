@@ -46,6 +46,7 @@ STATIC = ("index.html", "sample.html", "browse.js", "browse.css")
 # index columns that are bookkeeping, not something to filter by
 HIDDEN_COLUMNS = {"plan_index", "source_index"}
 FINGER_COLOURS = ["#ff3c3c", "#3cc83c", "#5050ff", "#c83cc8", "#ffa000"]  # thumb .. little (inspect's, in RGB)
+MAX_SCENE_FACES = 3000  # object mesh faces drawn in the 3D view (more are thinned evenly)
 
 
 def _static(name: str) -> bytes:
@@ -114,6 +115,16 @@ def sample_view(out: Output, key: str) -> tuple[dict, bytes, str]:
     if np.isfinite(box).all():
         overlays["hand_box"] = _finite(box)
         overlays["crop"] = _finite(geometry.crop_box(box))
+    # the 3D view: everything in the sample's camera frame (metres), exactly as stored — a left
+    # hand stays a left hand (only the loader mirrors, when it makes a crop)
+    scene: dict = {"K": _finite(K), "joints": _finite(j3) if np.isfinite(j3).all() else None}
+    if "hand_verts" in overlays:
+        scene["hand_verts"] = _finite(verts)
+    if objs is not None and s.flags.get("has_obj_pose") and s.object_id in objs:
+        v, f, _ = objs.get(s.object_id)
+        f = np.asarray(f)[:: max(1, -(-len(f) // MAX_SCENE_FACES))]  # every k-th face: a bounded page
+        scene["object"] = {"verts": _finite(geometry.transform_points(a["obj_pose"], v)),
+                           "faces": np.asarray(f, np.int64).tolist()}
     arrays = {k: (np.asarray(v).tolist() if np.asarray(v).size <= 64 * 3 else
                   {"shape": list(np.shape(v)), "first rows": np.asarray(v)[:8].tolist()})
               for k, v in sorted(a.items())}
@@ -121,7 +132,7 @@ def sample_view(out: Output, key: str) -> tuple[dict, bytes, str]:
     view = {"key": s.key, "output": _label(out), "side": s.side, "object_id": s.object_id, "ids": s.ids,
             "width": s.width, "height": s.height, "image_format": s.image_format,
             "conventions": meta.get("conventions") or meta.get("mano_convention"), "flags": s.flags,
-            "joint_names": list(JOINT_NAMES), "overlays": overlays, "arrays": _jsonable(arrays)}
+            "joint_names": list(JOINT_NAMES), "overlays": overlays, "scene": scene, "arrays": _jsonable(arrays)}
     return view, s.image, s.image_format
 
 

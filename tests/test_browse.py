@@ -81,6 +81,15 @@ def test_a_sample_view_draws_the_projections_computed_here(outs, site):
     x0, y0, x1, y1 = view["overlays"]["crop"]
     assert x1 - x0 == pytest.approx(side, abs=2e-3) and y1 - y0 == pytest.approx(side, abs=2e-3)
     assert (site / "samples" / view["image"]).read_bytes() == s.image  # the stored bytes, unchanged
+    # the 3D view is the camera frame as stored: a left hand is not mirrored into a right one
+    np.testing.assert_allclose(view["scene"]["joints"], X, atol=1e-3)
+    left = next(j for j in data["views"] if index[j]["side"] == "left")
+    text = (site / "samples" / f"{left}.js").read_text()
+    lv = json.loads(text[text.index("=") + 1:].rstrip().rstrip(";"))
+    o = next(Output.open(d) for d in outs if lv["key"] in set(pq.read_table(d / "index.parquet").column("key").to_pylist()))
+    np.testing.assert_allclose(lv["scene"]["joints"], o.sample(lv["key"]).arrays["joints3d"], atol=1e-3)
+    posed = lv["scene"]["object"]
+    assert len(posed["faces"]) > 0 and max(max(f) for f in posed["faces"]) < len(posed["verts"])
 
 
 def test_browse_usage_errors_are_one_line(outs, tmp_path):
@@ -158,6 +167,17 @@ def test_a_sample_page_loads_its_image_and_draws_the_overlays(outs, site, browse
         const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
         let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i]) n++; return n; }""")
     assert painted > 200  # joints, bones, crop and object points drawn
+    scene = """() => { const c = document.getElementById('scene');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i]) n++; return n; }"""
+    assert page.evaluate(scene) > 2000  # the 3D view drew the mesh, the skeleton and the frustum
+    before = page.evaluate("document.getElementById('scene').toDataURL()")
+    box = page.locator("#scene").bounding_box()
+    page.mouse.move(box["x"] + 100, box["y"] + 100)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 220, box["y"] + 140)
+    page.mouse.up()
+    assert page.evaluate("document.getElementById('scene').toDataURL()") != before  # the drag turned it
     first = page.inner_text("#key")
     page.click("#after")
     page.wait_for_function("document.getElementById('overlay').dataset.drawn === '1'")

@@ -201,6 +201,7 @@ function showSample(s) {
   document.getElementById("missing").textContent = missing.length ? "Not in this sample: " + missing.join(", ") + "." : "";
   img.onload = draw;
   img.src = "samples/" + s.image;
+  view3d(document.getElementById("scene"), s);
 
   function draw() {
     const scale = img.clientWidth / s.width;
@@ -232,4 +233,85 @@ function showSample(s) {
     }
     canvas.dataset.drawn = "1";
   }
+}
+
+// A small 3D viewer on a 2D canvas (no WebGL, so it draws in any browser, headless ones too):
+// points, lines and depth-sorted flat-shaded triangles under a perspective camera that orbits the
+// hand. It starts looking along the camera's axis, centred on the hand, so the first view is the image's.
+function view3d(canvas, s) {
+  const sc = s.scene, o = s.overlays;
+  if (!sc || !sc.joints) { canvas.replaceWith(Object.assign(document.createElement("p"), {textContent: "No 3D joints in this sample."})); return; }
+  const J = sc.joints;
+  const target = [0, 1, 2].map(k => J.reduce((a, p) => a + p[k], 0) / J.length);
+  const depth = Math.hypot(...target);
+  let yaw = 0, pitch = 0, dist = depth, drag = null;
+  const K = sc.K, W = s.width, H = s.height;
+  // the frustum: the image corners at the hand's depth
+  const corners = [[0, 0], [W, 0], [W, H], [0, H]].map(([u, v]) => [(u - K[0][2]) / K[0][0] * target[2], (v - K[1][2]) / K[1][1] * target[2], target[2]]);
+  const obj = sc.object;
+  function project(p) {
+    // rotate about the target (yaw about y, then pitch about x), then look from `dist` behind it
+    let x = p[0] - target[0], y = p[1] - target[1], z = p[2] - target[2];
+    const cy = Math.cos(yaw), sy = Math.sin(yaw), cp = Math.cos(pitch), sp = Math.sin(pitch);
+    [x, z] = [cy * x + sy * z, -sy * x + cy * z];
+    [y, z] = [cp * y - sp * z, sp * y + cp * z];
+    z += dist;
+    const f = canvas.width * K[0][0] / W;  // the image's field of view
+    return z > 1e-4 ? [canvas.width / 2 + f * x / z, canvas.height / 2 + f * y / z, z, x, y] : null;
+  }
+  function draw() {
+    const g = canvas.getContext("2d");
+    g.clearRect(0, 0, canvas.width, canvas.height);
+    if (obj) {
+      const P = obj.verts.map(project);
+      const tris = [];
+      for (const [a, b, c] of obj.faces) {
+        const pa = P[a], pb = P[b], pc = P[c];
+        if (!pa || !pb || !pc) continue;
+        // flat shading: how squarely the face looks at the viewer (|cos| of its view-space normal)
+        const u = [pb[3] - pa[3], pb[4] - pa[4], pb[2] - pa[2]], v = [pc[3] - pa[3], pc[4] - pa[4], pc[2] - pa[2]];
+        const n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        const facing = Math.abs(n[2]) / (Math.hypot(...n) || 1);
+        tris.push([(pa[2] + pb[2] + pc[2]) / 3, pa, pb, pc, facing]);
+      }
+      tris.sort((u, v) => v[0] - u[0]);  // far to near
+      for (const [, pa, pb, pc, facing] of tris) {
+        const light = Math.round(120 + 110 * facing);
+        g.fillStyle = `rgba(${light - 60}, ${light - 30}, ${light}, 0.85)`;
+        g.beginPath(); g.moveTo(pa[0], pa[1]); g.lineTo(pb[0], pb[1]); g.lineTo(pc[0], pc[1]); g.closePath(); g.fill();
+      }
+    }
+    g.strokeStyle = "#999"; g.lineWidth = 1;
+    const eye = project([0, 0, 0]), C = corners.map(project);
+    if (C.every(Boolean)) {
+      g.beginPath();
+      C.forEach((c, k) => { const d = C[(k + 1) % 4]; g.moveTo(c[0], c[1]); g.lineTo(d[0], d[1]); if (eye) { g.moveTo(eye[0], eye[1]); g.lineTo(c[0], c[1]); } });
+      g.stroke();
+    }
+    if (sc.hand_verts) {
+      g.fillStyle = "#ff80c0";
+      for (const p of sc.hand_verts.map(project)) if (p) g.fillRect(p[0] - 1, p[1] - 1, 2, 2);
+    }
+    const Q = J.map(project);
+    g.lineWidth = 3;
+    o.bones.forEach(([a, b], k) => {
+      if (!Q[a] || !Q[b]) return;
+      g.strokeStyle = o.finger_colours[Math.floor(k / 4)];
+      g.beginPath(); g.moveTo(Q[a][0], Q[a][1]); g.lineTo(Q[b][0], Q[b][1]); g.stroke();
+    });
+    g.fillStyle = "#d0b000";
+    for (const p of Q) if (p) { g.beginPath(); g.arc(p[0], p[1], 3, 0, 2 * Math.PI); g.fill(); }
+    canvas.dataset.drawn = String(Number(canvas.dataset.drawn || 0) + 1);
+  }
+  canvas.addEventListener("mousedown", e => { drag = [e.clientX, e.clientY, yaw, pitch]; });
+  window.addEventListener("mouseup", () => { drag = null; });
+  window.addEventListener("mousemove", e => {
+    if (!drag) return;
+    yaw = drag[2] + (e.clientX - drag[0]) * 0.01;
+    pitch = Math.max(-1.5, Math.min(1.5, drag[3] - (e.clientY - drag[1]) * 0.01));
+    draw();
+  });
+  canvas.addEventListener("wheel", e => { e.preventDefault(); dist = Math.max(0.05, dist * Math.exp(e.deltaY * 0.001)); draw(); }, {passive: false});
+  canvas.addEventListener("dblclick", () => { yaw = 0; pitch = 0; dist = depth; draw(); });
+  draw();
 }
