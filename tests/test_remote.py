@@ -216,3 +216,15 @@ def test_a_reconverted_remote_output_is_not_read_from_the_old_cached_shards(dex_
     assert [b["key"] for b in new_remote] == [b["key"] for b in first]
     assert all(np.array_equal(a["image"].numpy(), b["image"].numpy()) for a, b in zip(new_local, new_remote))
     assert not all(np.array_equal(a["image"].numpy(), b["image"].numpy()) for a, b in zip(first, new_remote))
+
+
+def test_browse_reads_a_remote_output_through_the_cache(s0_val, server, tmp_path):
+    from hodata import browse
+
+    _, url = _served(s0_val, server)
+    local = browse.build_site([s0_val], tmp_path / "local", samples=3)
+    remote_site = browse.build_site([url], tmp_path / "remote", samples=3)
+    assert local["rows"] == remote_site["rows"] and local["views"] == remote_site["views"] == 3
+    for f in sorted((tmp_path / "local").rglob("*")):
+        if f.is_file():
+            assert (tmp_path / "remote" / f.relative_to(tmp_path / "local")).read_bytes() == f.read_bytes(), f.name
