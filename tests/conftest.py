@@ -96,7 +96,7 @@ def minus_val(dex_tree, tmp_path_factory):
 # The longest files first: under pytest-xdist (scripts/test.sh, whole files per worker) a long
 # file that starts last leaves the other core idle while it runs.
 LONGEST_FIRST = ("test_learnability.py", "test_model.py", "test_model_exchange.py", "test_stream.py", "test_s3.py",
-                 "test_oakink.py")
+                 "test_oakink.py", "test_train_options.py", "test_browse.py", "test_model_options.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
