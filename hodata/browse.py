@@ -26,7 +26,6 @@ makes (``geometry.crop_box``, 2.2 x the box's longer side).
 
 from __future__ import annotations
 
-import html
 import http.server
 import json
 import math
@@ -57,9 +56,10 @@ def _label(out: Output) -> str:
     return f"{out.dataset}/{out.preset}"
 
 
-def table(outputs: list[Output]) -> dict:
-    """Every index row of every output, by column: {"columns": [{name, kind, values | dict+codes}],
-    "n": rows}. kind: "str" (dictionary-coded), "num" (numbers, null for NaN) or "bool"."""
+def table(outputs: list[Output]) -> tuple[dict, list[tuple[Output, str]]]:
+    """Every index row of every output, by column: ({"columns": [{name, kind, values | dict+codes}],
+    "n": rows, "title": ...}, the (output, key) of each row, in the table's order). kind: "str"
+    (dictionary-coded), "num" (numbers, null for NaN) or "bool"."""
     tables = [(o, o.index()) for o in outputs]
     names: list[str] = ["output"]
     for _, t in tables:
@@ -86,7 +86,8 @@ def table(outputs: list[Output]) -> dict:
             code = {w: i for i, w in enumerate(words)}
             cols.append({"name": name, "kind": "str", "dict": words,
                          "codes": [-1 if v is None else code[str(v)] for v in values]})
-    return {"columns": cols, "n": sum(t.num_rows for _, t in tables)}
+    rows = [(o, k) for o, t in tables for k in t.column("key").to_pylist()]
+    return {"columns": cols, "n": len(rows), "title": ", ".join(_label(o) for o in outputs)}, rows
 
 
 def _finite(a) -> list | None:
@@ -153,13 +154,6 @@ def _js(var: str, data) -> bytes:
     return f"window.{var} = {json.dumps(data, separators=(',', ':'), allow_nan=False)};\n".replace("</", "<\\/").encode()
 
 
-def _locate(outputs: list[Output]) -> list[tuple[Output, str]]:
-    rows = []
-    for o in outputs:
-        rows += [(o, k) for k in o.index(["key"]).column("key").to_pylist()]
-    return rows
-
-
 def _sample_files(view: dict, image: bytes, fmt: str, i: int) -> dict[str, bytes]:
     name = f"samples/{i}.{fmt}"
     view = dict(view, image=name.split("/", 1)[1])
@@ -179,7 +173,7 @@ def build_site(dirs, dest, samples: int = 500) -> dict:
     dest = Path(dest)
     if dest.exists() and any(dest.iterdir()) and not (dest / "rows.js").is_file():
         raise UsageError(f"--out {dest}: not empty and not a browse site; give a new folder")
-    rows = _locate(outputs)
+    data, rows = table(outputs)
     n = len(rows)
     chosen = sorted({round(i * (n - 1) / max(samples - 1, 1)) for i in range(min(samples, n))}) if n and samples else []
     if (dest / "samples").is_dir():
@@ -188,11 +182,9 @@ def build_site(dirs, dest, samples: int = 500) -> dict:
     for i in chosen:
         out, key = rows[i]
         view, image, fmt = sample_view(out, key)
-        for rel, data in _sample_files(view, image, fmt, i).items():
-            (dest / rel).write_bytes(data)
-    data = table(outputs)
+        for rel, body in _sample_files(view, image, fmt, i).items():
+            (dest / rel).write_bytes(body)
     data["views"] = chosen
-    data["title"] = ", ".join(_label(o) for o in outputs)
     (dest / "rows.js").write_bytes(_js("HODATA_ROWS", data))
     for name in STATIC:
         (dest / name).write_bytes(_static(name))
@@ -244,13 +236,11 @@ class _Handler(http.server.BaseHTTPRequestHandler):
 def serve(dirs, port: int = 8765, host: str = "127.0.0.1", ready: threading.Event | None = None):
     """Serve the browser for ``dirs`` until interrupted (every row has its view)."""
     outputs = open_outputs(dirs)
-    rows = _locate(outputs)
-    data = table(outputs)
+    data, rows = table(outputs)
     data["views"] = "all"
-    data["title"] = ", ".join(_label(o) for o in outputs)
     handler = type("Handler", (_Handler,), {"site": {"rows": rows, "rows_js": _js("HODATA_ROWS", data)}})
     server = http.server.ThreadingHTTPServer((host, port), handler)
-    print(f"[browse] {len(rows)} samples of {html.escape(data['title'])} at http://{host}:{server.server_port}/ "
+    print(f"[browse] {len(rows)} samples of {data['title']} at http://{host}:{server.server_port}/ "
           "(Ctrl-C stops)", flush=True)
     if ready is not None:
         ready.port = server.server_port
