@@ -40,6 +40,7 @@ from hodata import geometry
 from hodata.conventions import BONES, JOINT_NAMES
 from hodata.errors import UsageError
 from hodata.output import Output
+from hodata.visualize import object_points_in_image
 
 STATIC = ("index.html", "sample.html", "browse.js", "browse.css")
 # index columns that are bookkeeping, not something to filter by
@@ -108,10 +109,9 @@ def sample_view(out: Output, key: str) -> tuple[dict, bytes, str]:
     if verts is not None and s.flags.get("has_hand_verts") and np.isfinite(verts).all():
         overlays["hand_verts"] = _finite(geometry.project(verts.astype(np.float64), K))
     objs = out.objects()
-    if objs is not None and s.flags.get("has_obj_pose") and s.object_id in objs:
-        pts = geometry.transform_points(a["obj_pose"], objs.get(s.object_id)[2])
-        pts = pts[pts[:, 2] > 1e-6]
-        overlays["object_points"] = _finite(geometry.project(pts, K)) if len(pts) else None
+    uv_obj = object_points_in_image(s, objs)
+    if uv_obj is not None:
+        overlays["object_points"] = _finite(uv_obj) if len(uv_obj) else None
     box = a["hand_bbox"]
     if np.isfinite(box).all():
         overlays["hand_box"] = _finite(box)

@@ -37,16 +37,25 @@ def read_sample(out, key: str | None = None, index: int | None = None) -> schema
         raise UsageError(f"{key}: damaged ({type(e).__name__}: {e}); run hodata verify") from None
 
 
+def object_points_in_image(sample: schema.Sample, objects) -> np.ndarray | None:
+    """(n, 2) pixels of the object table's surface points under the sample's object pose (those
+    in front of the camera), or None when the sample has no posed object in ``objects``."""
+    if objects is None or not sample.flags["has_obj_pose"] or sample.object_id not in objects:
+        return None
+    a = sample.arrays
+    pts = geometry.transform_points(a["obj_pose"], objects.get(sample.object_id)[2])
+    return geometry.project(pts[pts[:, 2] > 1e-6], a["intrinsics"].astype(np.float64))
+
+
 def draw(sample: schema.Sample, objects=None) -> np.ndarray:
     """BGR image with the overlays (same size as the stored image)."""
     img = images.decode(sample.image, cv2.IMREAD_COLOR).copy()
     a = sample.arrays
     K = a["intrinsics"].astype(np.float64)
     h, w = img.shape[:2]
-    if objects is not None and sample.flags["has_obj_pose"] and sample.object_id in objects:
-        pts = geometry.transform_points(a["obj_pose"], objects.get(sample.object_id)[2])
-        pts = pts[pts[:, 2] > 1e-6]
-        for u, v in np.round(geometry.project(pts, K)).astype(int):
+    uv_obj = object_points_in_image(sample, objects)
+    if uv_obj is not None:
+        for u, v in np.round(uv_obj).astype(int):
             if 0 <= u < w and 0 <= v < h:
                 img[v, u] = OBJECT_COLOUR
     box = a["hand_bbox"]
