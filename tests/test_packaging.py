@@ -39,6 +39,11 @@ def test_wheel_holds_one_package_with_its_data_and_licence(wheel):
               "hodata/synthetic/dexycb_sequences.json", "hodata/py.typed", "hodata/browse_static/browse.js",
               "hodata/browse_static/index.html"):
         assert f in names, f
+    # every package of the source tree is in the wheel (a package missing from pyproject's list
+    # installs nothing and fails only at import, in the user's hands)
+    for init in sorted((REPO / "hodata").rglob("__init__.py")):
+        rel = init.relative_to(REPO).as_posix()
+        assert rel in names, f"{rel}: add its package to [tool.setuptools] packages"
     info = next(n for n in names if n.endswith(".dist-info/METADATA"))
     meta = zipfile.ZipFile(wheel).read(info).decode()
     assert "License-Expression: MIT" in meta
