@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 import textwrap
 from pathlib import Path
@@ -211,9 +212,10 @@ def cmd_stats(args) -> int:
         if not isinstance(args.dirs[0], Path):
             raise UsageError("stats: --out is required when the first output is a URL")
         args.out = args.dirs[0] / "report"
-    doc = build_report(args.dirs, args.out)
+    doc = build_report(args.dirs, args.out, samples=args.samples, browse=args.browse,
+                       command="hodata " + shlex.join(map(str, getattr(args, "argv", None) or [])))
     for o in doc["outputs"]:
-        print(f"{o['label']}: {o['samples']} samples, {o['shards']['count']} shards")
+        print(f"{o['label']}: {o['samples']:,} samples, {o['shards']['count']:,} shards")
     print(f"report: {Path(args.out) / 'report.html'} ({len(doc['plots'])} plots; numbers in stats.json)")
     return 0
 
@@ -346,6 +348,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("dirs", nargs="+", type=location, help="one or more hodata outputs (compared side by side)")
     st.add_argument("--out", type=Path, default=None,
                     help="report folder (default: the first output's report/ folder; required for a URL)")
+    st.add_argument("--samples", type=int, default=300,  # = hodata.report.numbers.DEFAULT_SAMPLES (a test checks)
+                    help="samples read from each output's shards for the joint positions and the sample grid "
+                    "(default 300; 0: the index and manifest only)")
+    st.add_argument("--browse", default=None, metavar="SITE",
+                    help="a `hodata browse` site of the same outputs (folder or URL): the report's counts link "
+                    "to its table, filtered")
     st.set_defaults(func=cmd_stats)
     ins = sub.add_parser("inspect", help="draw a sample with its projected joints, object points and crop box",
                          epilog="examples:\n  hodata inspect /tmp/s0-train --index 0 --out sample.png\n"
@@ -405,6 +413,7 @@ def main(argv=None) -> int:
         return 2
     try:
         args = build_parser().parse_args(argv)
+        args.argv = argv  # the command line as given (a report records it)
         return int(args.func(args) or 0)
     except UsageError as e:
         print(f"hodata: error: {e}", file=sys.stderr)

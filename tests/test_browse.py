@@ -205,15 +205,27 @@ def test_served_pages_read_any_sample_from_its_shard(outs, browser):
         ready.server.shutdown()
 
 
-def test_the_stats_report_opens_with_every_figure(outs, browser, tmp_path):
+def test_the_stats_report_opens_with_every_figure_and_its_links_filter_the_table(outs, site, browser, tmp_path):
     pytest.importorskip("matplotlib")
-    run_hodata("stats", *outs, "--out", tmp_path / "report", check=0)
+    run_hodata("stats", *outs, "--out", tmp_path / "report", "--browse", site, "--samples", "40", check=0)
     w = Watched(browser)
     w.page.goto((tmp_path / "report" / "report.html").as_uri())
     images = w.page.evaluate("Array.from(document.images).map(i => [i.alt, i.naturalWidth])")
     assert images and all(width > 0 for _, width in images), images
-    from hodata.report import caption
-
-    listed = json.loads((tmp_path / "report" / "stats.json").read_text())["plots"]
-    assert sorted(alt for alt, _ in images) == sorted(caption(name) for name in listed)  # every figure it lists
+    doc = json.loads((tmp_path / "report" / "stats.json").read_text())
+    assert sorted(alt for alt, _ in images) == sorted(doc["captions"][n] for n in doc["plots"])  # every figure it lists
+    assert {"grid_0", "grid_1", "joints_distance"} <= set(doc["plots"])
+    # each contents entry scrolls to its section
+    for href in w.page.evaluate("Array.from(document.querySelectorAll('nav a')).map(a => a.getAttribute('href'))"):
+        assert w.page.locator(href).count() == 1, href
+    assert not w.problems, w.problems
+    # a count in the per-camera table opens the browser's table filtered to exactly those samples
+    index = pq.read_table(outs[1] / "index.parquet").to_pylist()
+    serial = sorted({r["serial"] for r in index})[2]
+    expected = sum(r["serial"] == serial for r in index)
+    link = w.page.locator(f"#per-serial tr:has-text('{serial}') a").nth(1)  # the second output's column
+    assert int(link.inner_text().replace(",", "")) == expected
+    link.click()
+    w.page.wait_for_selector("#count")
+    assert _count(w.page) == expected
     assert not w.problems, w.problems

@@ -1,4 +1,4 @@
-"""Every option a user can pass — each `hodata convert` flag (preset parameters included), each
+"""Every option a user can pass — each `hodata convert` and `hodata stats` flag (preset parameters included), each
 loader option, each training-config key and each model option — names the tests that show it
 changes what it says it changes. A new option without one fails here, and so does a named test
 that no longer exists or no longer mentions the option: an option silently ignored is the
@@ -136,6 +136,11 @@ COVERAGE = {
     ("model", "asso_balance"): ["test_model_options.py::test_asso_balance_and_share_set_the_gradient_share"],
     ("model", "asso_share"): ["test_model_options.py::test_asso_balance_and_share_set_the_gradient_share"],
     ("model", "loss_weights"): ["test_model_options.py::test_asso_balance_and_share_set_the_gradient_share"],
+    ("stats", "--out"): ["test_cli_basics.py::test_stats_writes_into_the_output_by_default"],
+    ("stats", "--samples"): ["test_report.py::test_stats_numbers_equal_independent_counts",
+                             "test_report.py::test_the_report_page_reads_as_a_researcher_reads_it"],
+    ("stats", "--browse"): ["test_report.py::test_the_report_page_reads_as_a_researcher_reads_it",
+                            "test_browse.py::test_the_stats_report_opens_with_every_figure_and_its_links_filter_the_table"],
     ("model", "mano_tips"): ["test_model_options.py::test_mano_tips_picks_the_fingertip_vertices"],
 }
 
@@ -147,6 +152,8 @@ def _options():
     subs = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
     found = [("convert", o) for a in subs["convert"]._actions for o in a.option_strings
              if o.startswith("--") and o != "--help"]
+    found += [("stats", o) for a in subs["stats"]._actions for o in a.option_strings
+              if o.startswith("--") and o != "--help"]
     found += [("loader", f.name) for f in dataclasses.fields(LoaderConfig) if f.name not in ("dirs", "mode")]
     try:
         from hodata.model.config import ModelConfig

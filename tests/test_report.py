@@ -12,7 +12,6 @@ import pytest
 from helpers import run_hodata
 from helpers import npy, tar_samples
 from hodata import cards
-from hodata.report import caption
 from hodata.sources import SOURCES
 
 
@@ -27,8 +26,9 @@ def outputs(dex_tree, tmp_path_factory):
 
 def test_stats_numbers_equal_independent_counts(outputs, tmp_path):
     rep = tmp_path / "rep"
-    run_hodata("stats", outputs / "s0-val", outputs / "minus-val", "--out", rep, check=0)
+    run_hodata("stats", outputs / "s0-val", outputs / "minus-val", "--out", rep, "--samples", "0", check=0)
     doc = json.loads((rep / "stats.json").read_text())
+    tables = [pq.read_table(outputs / p / "index.parquet").to_pydict() for p in ("s0-val", "minus-val")]
     assert [o["preset"] for o in doc["outputs"]] == ["s0-val", "minus-val"]
     for o in doc["outputs"]:
         t = pq.read_table(outputs / o["preset"] / "index.parquet").to_pydict()
@@ -62,6 +62,24 @@ def test_stats_numbers_equal_independent_counts(outputs, tmp_path):
         m = json.loads((outputs / o["preset"] / "manifest.json").read_text())
         assert o["shards"]["bytes"] == [s["bytes"] for s in m["shards"]]
         assert [f["count"] for f in o["funnel"]] == [f["count"] for f in m["filters"]]
+        # viewpoints by side: each side's curve counts that side's rows
+        for name in ("hand_azimuth_deg", "palm_view_deg", "finger_flexion_deg"):
+            for side, h in o["by_side"][name].items():
+                vals = [x for x, sd in zip(t[name], t["side"]) if sd == side and x is not None and np.isfinite(x)]
+                assert h["n"] == len(vals) and h["median"] == pytest.approx(float(np.median(vals)), rel=1e-6)
+            assert set(o["by_side"][name]) == set(t["side"])
+    # axis ranges fit the data of both outputs together (the same bins for both): the image sizes,
+    # a few kB wide, get a range a few kB wide, cut at the 0.5 % / 99.5 % quantiles
+    kb = np.concatenate([np.array(t["image_bytes"], float) / 1000 for t in tables])
+    a, b = (o["histograms"]["image_kb"] for o in doc["outputs"])
+    assert a["edges"] == b["edges"]
+    e = np.array(a["edges"])
+    lo, hi = np.quantile(kb, [0.005, 0.995])
+    step = e[1] - e[0]
+    assert e[0] <= lo < e[0] + step and e[-1] - step < hi <= e[-1] and 20 <= len(e) - 1 <= 41
+    assert np.allclose(np.diff(e), step) and any(np.isclose(step, m * 10.0 ** k) for m in (1, 2, 2.5, 5)
+                                                  for k in range(-4, 4))
+    assert a["below"] + b["below"] == int((kb < e[0]).sum()) and a["above"] + b["above"] == int((kb > e[-1]).sum())
     minus = doc["outputs"][1]
     assert max(minus["histograms"]["hand_obj_dist_mm"]["max"], 0) <= 10.0  # the filter holds
     assert minus["contact_mm"] == 10.0 and doc["outputs"][0]["contact_mm"] is None
@@ -69,9 +87,10 @@ def test_stats_numbers_equal_independent_counts(outputs, tmp_path):
     for name, file in doc["plots"].items():
         img = cv2.imread(str(rep / file))
         assert img is not None and img.shape[0] > 50, file
-        assert f'alt="{html_mod.escape(caption(name))}"' in html
+        assert f'alt="{html_mod.escape(doc["captions"][name])}"' in html
     assert html.count("data:image/png;base64,") == len(doc["plots"]) >= 10
     assert "src=\"http" not in html  # self-contained
+    assert "grid_0" not in doc["plots"] and doc["outputs"][0]["joints"] is None  # --samples 0: no shard read
 
 
 def test_inspect_draws_joints_where_the_projection_says(outputs, tmp_path):
@@ -166,3 +185,81 @@ def test_shard_pattern_by_hand():
 
     assert shard_pattern("dexycb-s0-val", 8) == "dexycb-s0-val-{000000..000007}.tar"
     assert shard_pattern("x", 1) == "x-000000.tar" and shard_pattern("x", 0) is None
+
+
+def test_the_report_page_reads_as_a_researcher_reads_it(outputs, tmp_path):
+    """Header, contents, samples, joint positions from the shards (checked against the tars read
+    here), an empty validity rate with its reason, one number format, links into browse."""
+    import re
+
+    from hodata.cli import build_parser
+    from hodata.conventions import ROOT_JOINT
+    from hodata.report.numbers import DEFAULT_SAMPLES
+
+    rep, site = tmp_path / "rep", tmp_path / "site"
+    out = outputs / "minus-val"
+    run_hodata("stats", out, "--out", rep, "--samples", "100000", "--browse", site, check=0)
+    doc = json.loads((rep / "stats.json").read_text())
+    html = (rep / "report.html").read_text()
+    o = doc["outputs"][0]
+    # every sample was read: the per-joint distances from the wrist are those of the tars
+    samples = [f for tar in sorted(out.glob("*.tar")) for _, f in tar_samples(tar)]
+    by_side = {}
+    joints2d = 0
+    for f in samples:
+        meta = json.loads(f["meta.json"])
+        if meta["flags"]["has_hand3d"]:
+            j = npy(f["joints3d.npy"]).astype(np.float64)
+            by_side.setdefault(meta["side"], []).append(1000 * np.sqrt(((j - j[ROOT_JOINT]) ** 2).sum(1)))
+        if meta["flags"]["has_hand2d"]:
+            joints2d += int(np.isfinite(npy(f["joints2d.npy"])).all(1).sum())
+    assert o["joints"]["read"] == len(samples)
+    assert set(o["joints"]["distance_mm"]) == set(by_side)
+    for side, rows in by_side.items():
+        got = o["joints"]["distance_mm"][side]
+        assert got["n"] == len(rows)
+        assert np.allclose(got["p50"], np.median(np.array(rows), axis=0), atol=1e-3)
+    assert o["joints"]["uv"]["joints"] == joints2d
+    # the page: tool version, the command as given, the date; contents whose every link lands
+    assert re.search(r"hodata \d+\.\d+\.\d+ · <code>hodata stats .*--samples 100000", html)
+    assert re.search(r"\d{4}-\d\d-\d\d \d\d:\d\d UTC", html)
+    anchors = re.findall(r'<a href="#([^"]+)"', html)
+    assert len(anchors) >= 8 and all(f'id="{a}"' in html for a in anchors)
+    for name in ("grid_0", "joints_distance", "joints_uv", "wrist_uv", "validity"):
+        assert name in doc["plots"], name
+    # no MANO files at conversion: the empty hand-vertex rate says why
+    assert o["flags"]["has_hand_verts"] == 0 and "converted without MANO files" in html
+    # one number format: counts 1,234; shares 12.3 %; sizes 1.2 MB
+    cells = [c for row in re.findall(r"<tr>(.*?)</tr>", html)  # the first cell names the row
+             for c in re.findall(r"<td>(?:<a [^>]*>)?([^<]*)", row)[1:]]
+    numeric = [c for c in cells if re.match(r"^[\d–]", c)]
+    fmt = re.compile(r"^(–|\d{1,3}(,\d{3})*|\d+\.\d %|[\d,]+\.\d (MB|kB)|\d+\.\d+\.\d+)$")
+    assert numeric and all(fmt.match(c) for c in numeric), [c for c in numeric if not fmt.match(c)]
+    assert not re.search(r"\d[eE][-+]\d", html.split("<nav>")[1].split("data:image")[0])
+    # a count links to the browser's table filtered to that value of that output
+    t = pq.read_table(out / "index.parquet").to_pydict()
+    subject = t["subject"][0]
+    link = next(h for h in re.findall(r'href="([^"#]*index\.html#[^"]+)"', html) if "subject" in h)
+    from urllib.parse import unquote
+
+    target, state = link.split("#")
+    assert (rep / unquote(target)).resolve() == (site / "index.html").resolve()
+    f = json.loads(unquote(state))["f"]
+    assert f == {"output": "dexycb/minus-val", "subject": subject}
+    # the command line's default is the report's
+    sub = next(a for a in build_parser()._actions if hasattr(a, "choices") and a.choices and "stats" in a.choices)
+    assert sub.choices["stats"].get_default("samples") == DEFAULT_SAMPLES
+
+
+def test_fitted_ranges_by_hand():
+    from hodata.report.numbers import _nice_step, fitted_edges
+
+    assert [_nice_step(x) for x in (0.3, 0.07, 1.0, 2.2, 4.0, 7.0, 120.0)] == [0.5, 0.1, 1.0, 2.5, 5.0, 10.0, 200.0]
+    # sizes of 35-38 kB: a 35-38 axis in 0.1 kB bins, not 0-40
+    e = fitted_edges(np.linspace(35.0, 38.0, 1001))
+    assert e[0] == pytest.approx(35.0) and e[-1] == pytest.approx(38.0) and len(e) == 31
+    # an outlier beyond the 99.5 % quantile does not stretch the axis
+    e = fitted_edges(np.r_[np.full(999, 100.0) + np.linspace(0, 40, 999), 800.0])
+    assert e[-1] < 150 and e[0] >= 95
+    e = fitted_edges([5.0, 5.0])  # one value: a small range around it (5 % each side)
+    assert e[0] < 5.0 < e[-1] and 0.5 <= e[-1] - e[0] <= 0.55
