@@ -108,40 +108,48 @@ def legend(width: int) -> np.ndarray:
     return strip
 
 
+def grid_picture(out, keys: list[str], tile_width: int = 320) -> np.ndarray:
+    """The samples ``keys`` drawn side by side (a near-square grid), with the legend below."""
+    out = out if isinstance(out, Output) else Output.open(out, require_shards=False)
+    objs = out.objects()
+    tiles = []
+    for key in keys:
+        try:
+            im = draw(read_sample(out, key=key), objs)
+        except SampleError as e:
+            raise UsageError(f"{key} of {out.dir}: cannot be drawn ({e})") from None
+        th = round(im.shape[0] * tile_width / im.shape[1])
+        tiles.append(cv2.resize(im, (tile_width, th), interpolation=cv2.INTER_AREA))
+    cols = int(np.ceil(np.sqrt(len(tiles))))
+    th = max(t.shape[0] for t in tiles)
+    canvas = np.zeros((th * int(np.ceil(len(tiles) / cols)), tile_width * cols, 3), np.uint8)
+    for n, t in enumerate(tiles):
+        r, c = divmod(n, cols)
+        canvas[r * th:r * th + t.shape[0], c * tile_width:(c + 1) * tile_width] = t
+    return np.vstack([canvas, legend(canvas.shape[1])])
+
+
+def write_picture(picture: np.ndarray, dest) -> Path:
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(dest), picture):
+        raise UsageError(f"--out {dest}: cannot write an image there (use .png or .jpg)")
+    return dest
+
+
 def inspect(out, dest, key=None, index=None, grid: int | None = None, seed: int = 0, tile_width: int = 320) -> Path:
     """Write the picture of one sample, or a grid of ``grid`` random samples, to ``dest``."""
     dest = Path(dest)
     if dest.suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise UsageError(f"--out {dest}: the picture is written as .png or .jpg")
     out = Output.open(out, require_shards=False)
-    objs = out.objects()
     if grid:
-        n = out.index(["key"]).num_rows
+        keys = out.index(["key"]).column("key").to_pylist()
         rng = np.random.default_rng(seed)
-        picks = sorted(rng.choice(n, size=min(grid, n), replace=False).tolist())
-        tiles = []
-        for i in picks:
-            try:
-                im = draw(read_sample(out, index=i), objs)
-            except SampleError as e:
-                raise UsageError(f"sample {i} of {out.dir}: cannot be drawn ({e})") from None
-            th = round(im.shape[0] * tile_width / im.shape[1])
-            tiles.append(cv2.resize(im, (tile_width, th), interpolation=cv2.INTER_AREA))
-        cols = int(np.ceil(np.sqrt(len(tiles))))
-        th = max(t.shape[0] for t in tiles)
-        canvas = np.zeros((th * int(np.ceil(len(tiles) / cols)), tile_width * cols, 3), np.uint8)
-        for n, t in enumerate(tiles):
-            r, c = divmod(n, cols)
-            canvas[r * th:r * th + t.shape[0], c * tile_width:(c + 1) * tile_width] = t
-        picture = canvas
-    else:
-        try:
-            picture = draw(read_sample(out, key=key, index=index), objs)
-        except SampleError as e:
-            raise UsageError(f"{key or index}: cannot be drawn ({e})") from None
-    picture = np.vstack([picture, legend(picture.shape[1])])
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(dest), picture):
-        raise UsageError(f"--out {dest}: cannot write an image there (use .png or .jpg)")
-    return dest
-
+        picks = sorted(rng.choice(len(keys), size=min(grid, len(keys)), replace=False).tolist())
+        return write_picture(grid_picture(out, [keys[i] for i in picks], tile_width), dest)
+    try:
+        picture = draw(read_sample(out, key=key, index=index), out.objects())
+    except SampleError as e:
+        raise UsageError(f"{key or index}: cannot be drawn ({e})") from None
+    return write_picture(np.vstack([picture, legend(picture.shape[1])]), dest)

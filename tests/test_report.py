@@ -263,3 +263,20 @@ def test_fitted_ranges_by_hand():
     assert e[-1] < 150 and e[0] >= 95
     e = fitted_edges([5.0, 5.0])  # one value: a small range around it (5 % each side)
     assert e[0] < 5.0 < e[-1] and 0.5 <= e[-1] - e[0] <= 0.55
+
+
+def test_sampled_keys_come_from_a_few_shards_spread_over_the_output():
+    import pyarrow as pa
+
+    from hodata.report.numbers import sampled_keys
+
+    keys = [f"k{i:03d}" for i in range(50)]
+    shards = [f"s{i // 5}.tar" for i in range(50)]  # 10 shards of 5
+    t = pa.table({"key": keys, "shard": shards})
+    got = sampled_keys(t, 8, shards=4)
+    # shards 0, 3, 6, 9 (round(i * 9 / 3)); their 20 rows; 8 of them at round(i * 19 / 7)
+    rows = [r for r in range(50) if r // 5 in (0, 3, 6, 9)]
+    assert got == [keys[rows[round(i * 19 / 7)]] for i in range(8)]
+    assert {shards[keys.index(k)] for k in got} == {"s0.tar", "s3.tar", "s6.tar", "s9.tar"}
+    assert sampled_keys(t, 1000, shards=2) == keys[:5] + keys[45:]  # every row of the two shards
+    assert sampled_keys(t, 0) == []

@@ -44,11 +44,14 @@ def build_report(dirs, out_dir, *, samples: int = DEFAULT_SAMPLES, browse: str |
         raise UsageError(f"--out {out}: not writable ({e.strerror})") from None
     plots = make_plots(stats, out)
     if samples:
-        from hodata.visualize import inspect
+        from hodata.report.numbers import evenly_spaced
+        from hodata.visualize import grid_picture, write_picture
 
         for i, (d, s) in enumerate(zip(dirs, stats)):
-            if s["samples"]:
-                plots[f"grid_{i}"] = inspect(d, out / f"grid_{i}.png", grid=min(GRID_SAMPLES, samples))
+            keys = s["sampled_keys"]
+            if keys:  # from the shards the statistics read
+                keys = [keys[j] for j in evenly_spaced(len(keys), GRID_SAMPLES)]
+                plots[f"grid_{i}"] = write_picture(grid_picture(d, keys), out / f"grid_{i}.png")
         plots = {**{k: v for k, v in plots.items() if k.startswith("grid_")},
                  **{k: v for k, v in plots.items() if not k.startswith("grid_")}}
     created = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

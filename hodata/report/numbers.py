@@ -1,6 +1,6 @@
 """The numbers of ``hodata stats``, from outputs' ``index.parquet`` and ``manifest.json`` (quick on
 the full datasets), plus what only the samples hold (joint positions beyond the wrist, the drawn
-sample grid) from an evenly spaced subset of at most ``samples`` samples read from the shards.
+sample grid) from at most ``samples`` samples of at most ``SAMPLE_SHARDS`` shards.
 
 Every number the report shows is in the dict ``output_stats`` returns (``stats.json``).
 Dataset-agnostic: the categorical columns are the output's identifier columns plus side and
@@ -51,6 +51,7 @@ WRIST_GRID = 20  # cells per side of the wrist- and joint-position heatmaps
 FIT_BINS = 40
 FIT_QUANTILES = (0.005, 0.995)  # the fitted range leaves the extreme 0.5 % each side out (counted as below / above)
 DEFAULT_SAMPLES = 300  # samples read from the shards for the joint distributions and the grid
+SAMPLE_SHARDS = 4  # ... from at most this many shards, spread over the output (a remote one downloads them)
 
 
 # --- reading ------------------------------------------------------------------------------
@@ -168,6 +169,23 @@ def evenly_spaced(n: int, k: int) -> list[int]:
     return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
 
 
+def sampled_keys(table, k: int, shards: int = SAMPLE_SHARDS) -> list[str]:
+    """``k`` keys spread evenly over the rows of at most ``shards`` shards, themselves spread
+    evenly over the output (first and last included): a full dataset's report reads a few
+    shards, not one per sample."""
+    if "key" not in table.column_names or k <= 0:
+        return []
+    keys = table.column("key").to_pylist()
+    if "shard" in table.column_names:
+        of = table.column("shard").to_pylist()
+        names = list(dict.fromkeys(of))  # in the index's order
+        chosen = {names[i] for i in evenly_spaced(len(names), shards)}
+        rows = [i for i, s in enumerate(of) if s in chosen]
+    else:
+        rows = list(range(len(keys)))
+    return [keys[rows[i]] for i in evenly_spaced(len(rows), k)]
+
+
 def joint_stats(output, keys: list[str]) -> dict:
     """Per-joint distributions of the given samples: the distance of each joint from the wrist
     (mm; quantiles 5/25/50/75/95 %, by side) and where all 21 joints fall in the image (a
@@ -252,8 +270,7 @@ def output_stats(out, edges: dict | None = None, samples: int = 0, _loaded=None)
     shards = manifest.get("shards", [])
     total_bytes = sum(s["bytes"] for s in shards)
     options = manifest.get("options", {}).get("options", {}) if isinstance(manifest.get("options"), dict) else {}
-    keys = table.column("key").to_pylist() if n else []
-    picked = [keys[i] for i in evenly_spaced(n, samples)]
+    picked = sampled_keys(table, samples)
     return {
         "dir": str(out), "label": label(manifest, out), "dataset": manifest.get("dataset"),
         "dataset_version": manifest.get("dataset_version"), "browse_label": f"{manifest.get('dataset')}/"
@@ -267,7 +284,7 @@ def output_stats(out, edges: dict | None = None, samples: int = 0, _loaded=None)
         "flags": flags, "histograms": hists, "by_side": by_side, "notes": notes,
         "wrist_uv": {"grid": grid.astype(int).tolist(), "n": int(len(u)),
                      "outside": int((~((u >= 0) & (u <= 1) & (v >= 0) & (v <= 1))).sum())},
-        "joints": joint_stats(output, picked) if picked else None,
+        "joints": joint_stats(output, picked) if picked else None, "sampled_keys": picked,
         "contact_mm": contact[0] if contact else None,
         "shards": {"count": len(shards), "pattern": manifest.get("shard_pattern"), "samples": [s["samples"] for s in shards],
                    "bytes": [s["bytes"] for s in shards], "total_bytes": total_bytes,
