@@ -45,5 +45,6 @@ def run_demo(out: Path, workers: int = 2) -> int:
     scores = json.loads((out / "eval" / "scores.json").read_text())
     shown = {k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in scores.items() if k != "hand_pck_curve"}
     print(f"[demo] evaluation on minus-val: {json.dumps(shown)}")  # rounded for people; scores.json keeps all digits
-    print(f"[demo] done: report {out}/report/report.html, picture {out}/inspect.png, runs in {out}/runs")
+    print(f"[demo] done: report {out}/report/report.html, sample browser {out}/browse/index.html, "
+          f"picture {out}/inspect.png, runs in {out}/runs")
     return 0

@@ -1,4 +1,4 @@
-# The embedded default job on generated data: generate → convert → verify → stats → inspect →
+# The embedded default job on generated data: generate → convert → verify → browse → stats → inspect →
 # pretrain (ObMan) → fine-tune (DexYCB⁻) → evaluate. Run by `hodata demo` (bash scripts/demo.sh).
 name: demo
 vars: {WORKERS: "2"}
@@ -26,8 +26,11 @@ stages:
     hodata: [verify, "${OUT}/s0-train"]
   - name: verify minus-train
     hodata: [verify, "${OUT}/minus-train"]
+  - name: sample browser
+    hodata: [browse, "${OUT}/s0-train", "${OUT}/minus-train", --out, "${OUT}/browse", --samples, "100"]
+    done_when: ["${OUT}/browse/rows.js"]
   - name: statistics report
-    hodata: [stats, "${OUT}/s0-train", "${OUT}/minus-train", --out, "${OUT}/report"]
+    hodata: [stats, "${OUT}/s0-train", "${OUT}/minus-train", --out, "${OUT}/report", --browse, "${OUT}/browse"]
     done_when: ["${OUT}/report/stats.json"]
   - name: inspect picture
     hodata: [inspect, "${OUT}/s0-train", --grid, "6", --out, "${OUT}/inspect.png"]
