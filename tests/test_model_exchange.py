@@ -170,41 +170,6 @@ def test_an_oracle_scores_zero_in_the_dexycb_evaluator_with_both_hands(dex_tree,
     assert scores["absolute_uses_gt_root"] is True and (tmp_path / "eval" / "pck.png").is_file()
 
 
-def _ddp_eval(rank, world, port, out_dir, result_dir):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
-    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
-    from hodata.model.scoring import predict
-
-    loader = make_loader(LoaderConfig(dirs=[out_dir], mode="eval", batch_size=3, num_workers=0, crop_size=32))
-
-    class Zero(torch.nn.Module):
-        hme = SimpleNamespace(mano=SimpleNamespace(faces=torch.zeros(1, 3, dtype=torch.long)))
-        ome = SimpleNamespace(faces=torch.zeros(1, 3, dtype=torch.long))
-
-        def forward(self, image):
-            B = len(image)
-            return {"hand": {"joints": torch.zeros(B, 21, 3), "verts": torch.zeros(B, 778, 3)},
-                    "obj": {"verts": torch.zeros(B, 642, 3)}}
-
-    p = predict(Zero(), loader)
-    with open(os.path.join(result_dir, f"rank{rank}.json"), "w") as f:
-        json.dump({"own": len(loader.indices), "keys": p["keys"]}, f)
-    torch.distributed.destroy_process_group()
-
-
-def test_evaluation_under_ddp_scores_every_sample_once(minus_val, tmp_path):
-    import pyarrow.parquet as pq
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    torch.multiprocessing.spawn(_ddp_eval, args=(2, port, str(minus_val), str(tmp_path)), nprocs=2, join=True)
-    r = [json.loads((tmp_path / f"rank{k}.json").read_text()) for k in (0, 1)]
-    index = pq.read_table(minus_val / "index.parquet", columns=["key"]).column("key").to_pylist()
-    assert r[0]["own"] + r[1]["own"] == len(index) and 0 < r[0]["own"] < len(index)
-    assert r[0]["keys"] == r[1]["keys"] == index  # every rank has all samples, once, in index order
-
-
 def test_a_crafted_checkpoint_runs_nothing(tmp_path):
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
@@ -223,14 +188,23 @@ def test_a_crafted_checkpoint_runs_nothing(tmp_path):
     assert not marker.exists()
 
 
-def test_unknown_training_config_keys_are_refused(tmp_path):
+def test_unknown_training_config_keys_are_refused(tmp_path, capsys):
     cfg = tmp_path / "c.yaml"
-    for text, word in (("loader: {crop_scal: 2.0}\n", "crop_scale"), ("lerning_rate: 1\n", None),
-                       ("model: {iteration: 2}\n", "iterations"), ("stages: [{epochs: 1, lr: 1.0, freeze: true}]\n", "freeze_encoders")):
+    from hodata.model.train import main
+
+    for k, (text, word) in enumerate((("loader: {crop_scal: 2.0}\n", "crop_scale"), ("lerning_rate: 1\n", None),
+                                      ("model: {iteration: 2}\n", "iterations"),
+                                      ("stages: [{epochs: 1, lr: 1.0, freeze: true}]\n", "freeze_encoders"))):
         cfg.write_text("name: t\nout: " + str(tmp_path / "o") + "\n" + text)
-        p = subprocess.run([sys.executable, "-m", "hodata.model.train", "--config", cfg], capture_output=True, text=True)
-        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
-        assert "unknown key" in p.stderr and (word is None or word in p.stderr), p.stderr
+        if k == 0:  # the command line itself, once; the other cases in this process (the same main)
+            p = subprocess.run([sys.executable, "-m", "hodata.model.train", "--config", cfg], capture_output=True,
+                               text=True)
+            rc, err = p.returncode, p.stderr
+        else:
+            capsys.readouterr()
+            rc, err = main(["--config", str(cfg)]), capsys.readouterr().err
+        assert rc == 2 and "Traceback" not in err, err
+        assert "unknown key" in err and (word is None or word in err), err
 
 
 def test_real_data_config_needs_imagenet_weights(tmp_path):
@@ -283,9 +257,11 @@ def _tiny_run(data, run, steps: int):
     return run
 
 
-def test_evaluate_usage_errors_are_one_line(minus_val, tmp_path):
+def test_evaluate_usage_errors_are_one_line(minus_val, tmp_path, capsys):
     """A checkpoint whose weights do not fit its model, or an unknown model key, is exit 2 with one
     line; so is a missing MANO folder."""
+    from hodata.model.evaluate import main as evaluate_main
+
     run = _tiny_run(minus_val, tmp_path / "run", steps=1)
     ck = torch.load(run / "final.pt", weights_only=True)
     bad_shape = dict(ck, model={**ck["model"], "hme.pose.weight": torch.zeros(3, 3)})
@@ -294,10 +270,16 @@ def test_evaluate_usage_errors_are_one_line(minus_val, tmp_path):
     for name, content, words in (("shape.pt", bad_shape, "do not fit"), ("key.pt", bad_key, "no_such_option"),
                                  ("mano.pt", no_mano, "MANO_RIGHT.pkl")):
         torch.save(content, tmp_path / name)
-        p = subprocess.run([sys.executable, "-m", "hodata.model.evaluate", "--checkpoint", tmp_path / name,
-                            "--data", minus_val, "--out", tmp_path / "o", "--workers", "0"], capture_output=True, text=True)
-        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
-        assert words in p.stderr.strip().splitlines()[-1], p.stderr
+        args = ["--checkpoint", str(tmp_path / name), "--data", str(minus_val), "--out", str(tmp_path / "o"),
+                "--workers", "0"]
+        if name == "shape.pt":  # the command line itself, once; the other cases in this process
+            p = subprocess.run([sys.executable, "-m", "hodata.model.evaluate", *args], capture_output=True, text=True)
+            rc, err = p.returncode, p.stderr
+        else:
+            capsys.readouterr()
+            rc, err = evaluate_main(args), capsys.readouterr().err
+        assert rc == 2 and "Traceback" not in err, err
+        assert words in err.strip().splitlines()[-1], err
 
 
 def test_torchrun_evaluation_scores_every_sample_once_and_writes_once(minus_val, tmp_path):
