@@ -14,6 +14,12 @@ def _private_cache(tmp_path_factory):
     import os
 
     os.environ["HODATA_CACHE"] = str(tmp_path_factory.mktemp("hodata_cache"))
+    # Subprocesses (`python -m hodata ...`) import the hodata this session imported: under a
+    # mutation tool that is its mutated copy (mutmut's mutants/), not the editable install.
+    import hodata
+
+    here = str(Path(hodata.__file__).resolve().parents[1])
+    os.environ["PYTHONPATH"] = os.pathsep.join([here, *filter(None, [os.environ.get("PYTHONPATH")])])
     if os.environ.get("PYTEST_XDIST_WORKER"):
         # Two workers share the two cores: one compute thread each (and in their subprocesses),
         # or torch's spinning threads fight each other for the cores.
