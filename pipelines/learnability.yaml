@@ -2,15 +2,17 @@
 # benchmarks/bench_learn.py on generated ObMan (1,200 samples) to show that the model learns
 # from pixels. A hodata.model.train config; bench_learn.py sets out, train, eval and seed.
 # What differs from the paper's configuration, and why:
-# * 64 px crops and batch 16: a 2-core CPU does ~1 step/s (no exchange) to ~0.6 step/s (P = 2);
+# * 64 px crops and batch 16: a 2-core CPU does ~1.2 step/s (no exchange) to ~0.7 step/s (P = 2);
 # * global_rotation: 6d: a continuous rotation for the hand's global orientation (axis-angle
 #   wraps at pi; from random encoders it learns markedly slower in a few hundred steps);
-# * augment: false: 400 steps are too few for augmentation to pay off;
+# * augment: false: 600 steps are too few for augmentation to pay off;
 # * random encoders (no ImageNet weights on a machine without network);
-# * Adam 3e-4 for 4 epochs (300 steps of the 1,200 samples), then 3e-5 to the end — the paper's
+# * Adam 3e-4 for 6 epochs (450 steps of the 1,200 samples), then 3e-5 to the end — the paper's
 #   drop of the rate by 10x for its last stage, early: measured without exchange, seed 0, 400
 #   steps, held-out seen categories: 1e-4 throughout 51.4 mm (at 300 steps), 1e-3 -> 1e-4 46.0 mm,
-#   3e-4 -> 3e-5 42.9 mm.
+#   3e-4 -> 3e-5 42.9 mm;
+# * 600 steps: one run takes about 14 minutes on the 2 cores (400 steps reached 0.53x the mean
+#   predictor's hand error, 600 steps 0.49x, the mean of 3 seeds: the 0.5x target; model/README.md).
 name: learnability
 out: runs/learnability
 seed: 0
@@ -20,7 +22,7 @@ eval: []
 model: {object_classes: 3, global_rotation: 6d}  # the training split has 3 categories
 loader: {batch_size: 16, num_workers: 1, crop_size: 64, shuffle_buffer: 400, augment: false}
 stages:
-  - {epochs: 4, lr: 3.0e-4, freeze_encoders: false}
+  - {epochs: 6, lr: 3.0e-4, freeze_encoders: false}
   - {epochs: 1000, lr: 3.0e-5, freeze_encoders: false}
-max_steps: 400
+max_steps: 600
 log_every: 20

@@ -2,12 +2,14 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 
 import pyarrow.parquet as pq
+import pytest
 
 from helpers import one_line_error, run_hodata
 from helpers import manifest, shard_hashes
@@ -18,8 +20,17 @@ def _convert(tree, out, *extra):
                       "--shard-size", "50", "--no-progress", *extra, check=0)
 
 
-def test_two_runs_and_worker_counts_give_identical_bytes(dex_tree, tmp_path):
-    _convert(dex_tree, tmp_path / "a", "--workers", "1")
+@pytest.fixture(scope="module")
+def reference(dex_tree, tmp_path_factory):
+    """One uninterrupted single-worker conversion: the bytes the other runs must reproduce (the
+    tests only read it)."""
+    ref = tmp_path_factory.mktemp("writer_ref") / "ref"
+    _convert(dex_tree, ref, "--workers", "1")
+    return ref
+
+
+def test_two_runs_and_worker_counts_give_identical_bytes(dex_tree, reference, tmp_path):
+    shutil.copytree(reference, tmp_path / "a")
     _convert(dex_tree, tmp_path / "b", "--workers", "2")
     ha, hb = shard_hashes(tmp_path / "a"), shard_hashes(tmp_path / "b")
     assert len(ha) == 13 and ha == hb
@@ -29,9 +40,8 @@ def test_two_runs_and_worker_counts_give_identical_bytes(dex_tree, tmp_path):
     assert shard_hashes(tmp_path / "a") == hb
 
 
-def test_sigkill_then_resume_equals_uninterrupted(dex_tree, tmp_path):
-    ref = tmp_path / "ref"
-    _convert(dex_tree, ref, "--workers", "1")
+def test_sigkill_then_resume_equals_uninterrupted(dex_tree, reference, tmp_path):
+    ref = reference
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "hodata", "convert", "--dataset", "dexycb", "--root", str(dex_tree), "--split",
            "s0-train", "--out", str(out), "--shard-size", "50", "--workers", "1", "--no-progress"]
@@ -51,9 +61,8 @@ def test_sigkill_then_resume_equals_uninterrupted(dex_tree, tmp_path):
     assert not list(out.glob(".*tmp*"))
 
 
-def test_partitions_share_one_output(dex_tree, tmp_path):
-    ref, out = tmp_path / "ref", tmp_path / "parts"
-    _convert(dex_tree, ref, "--workers", "2")
+def test_partitions_share_one_output(dex_tree, reference, tmp_path):
+    ref, out = reference, tmp_path / "parts"
     p0 = _convert(dex_tree, out, "--partition", "0/2", "--workers", "1")
     assert "partition 0/2" in p0.stdout and not (out / "manifest.json").exists()
     assert len(list(out.glob("*.tar"))) == 7  # shards 0, 2, ..., 12
@@ -113,9 +122,8 @@ def test_a_foreign_folder_and_an_output_inside_the_root_are_refused(dex_tree, tm
     assert not (dex_tree / "out").exists()
 
 
-def test_four_partitions_started_at_once_finish_as_one_run(dex_tree, tmp_path):
-    ref, out = tmp_path / "ref", tmp_path / "parts"
-    _convert(dex_tree, ref, "--workers", "1")
+def test_four_partitions_started_at_once_finish_as_one_run(dex_tree, reference, tmp_path):
+    ref, out = reference, tmp_path / "parts"
     cmd = [sys.executable, "-m", "hodata", "convert", "--dataset", "dexycb", "--root", str(dex_tree), "--split",
            "s0-train", "--out", str(out), "--shard-size", "50", "--workers", "1", "--no-progress"]
     procs = []
@@ -179,13 +187,12 @@ def test_members_of_a_sample_are_written_in_sorted_order(dex_tree, tmp_path):
         assert [k for i, k in enumerate(keys) if i == 0 or k != keys[i - 1]] == list(by_key)
 
 
-def test_a_full_disk_is_one_line_leaves_no_temp_files_and_resumes(dex_tree, tmp_path, monkeypatch, capsys):
+def test_a_full_disk_is_one_line_leaves_no_temp_files_and_resumes(dex_tree, reference, tmp_path, monkeypatch, capsys):
     import errno
 
     from hodata import cli, tario
 
-    ref = tmp_path / "ref"
-    _convert(dex_tree, ref, "--workers", "1")
+    ref = reference
     out = tmp_path / "full"
     real = tario.ShardTarWriter.write_sample
     calls = {"n": 0}
