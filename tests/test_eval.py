@@ -265,3 +265,37 @@ def test_intersection_volume_closes_an_open_hand_surface_first():
     axes = [np.arange(a + pitch * 0.5013, b, pitch) for a, b in zip(lo, hi)]
     open_vol = (metrics.grid_inside(ov, of, *axes) & metrics.grid_inside(hv, open_f, *axes)).sum() * pitch ** 3
     assert open_vol < 0.8 * expected, (open_vol * 1e6, expected * 1e6)
+
+
+def test_chamfer_by_hand_off_the_origin():
+    """Two predicted points away from the origin (a prediction at the origin hides a unit slip):
+    GT (1,0,0) and (2,0,0) mm; predictions (5,0,0) and (0,4,0) mm. Nearest distances: from GT
+    4 and 3; from the predictions 3 and sqrt(17)."""
+    c = metrics.chamfer(np.array([[0.005, 0, 0], [0, 0.004, 0]]), np.array([[0.001, 0, 0], [0.002, 0, 0]]))
+    assert c["squared_mm2"] == pytest.approx((16 + 9) / 2 + (9 + 17) / 2)
+    assert c["mm"] == pytest.approx((4 + 3) / 2 + (3 + np.sqrt(17)) / 2)
+
+
+def test_scale_translation_alignment_uses_wrist_and_middle_mcp_by_default():
+    """The default bone is wrist (0) -> middle MCP (9): a prediction twice GT's size with joints
+    1 and 10 moved is scaled by exactly 1/2 and moved onto GT's wrist (another bone or root
+    gives another result); a zero-length bone is not divided by."""
+    rng = np.random.default_rng(3)
+    gt = rng.normal(0, 0.05, (21, 3))
+    pred = 2.0 * gt + [0.1, 0.2, 0.3]
+    pred[1] += [0.03, 0.0, 0.0]
+    pred[10] += [0.0, 0.04, 0.0]
+    expected = 0.5 * pred + (gt[0] - 0.5 * pred[0])  # |pred[9] - pred[0]| = 2 |gt[9] - gt[0]|
+    np.testing.assert_allclose(metrics.align_scale_translation(pred, gt), expected, atol=1e-12)
+    flat = pred.copy()
+    flat[9] = flat[0]  # no bone to measure: moved, not scaled
+    out = metrics.align_scale_translation(flat, gt)
+    np.testing.assert_allclose(out, flat + (gt[0] - flat[0]), atol=1e-12)
+
+
+def test_point_errors_over_a_batch_are_per_point():
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(5, 21, 3)), rng.normal(size=(5, 21, 3))
+    by_hand = np.array([[np.sqrt(sum((a[n, k, i] - b[n, k, i]) ** 2 for i in range(3))) for k in range(21)]
+                        for n in range(5)])
+    np.testing.assert_allclose(metrics.point_errors(a, b), by_hand, rtol=1e-12)
