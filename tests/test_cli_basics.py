@@ -84,3 +84,30 @@ def test_stats_writes_into_the_output_by_default(tmp_path):
     assert (tmp_path / "o" / "report" / "report.html").is_file() and "o/report/report.html" in p.stdout
     p = run_hodata("stats", "s3://bucket/x", check=2)
     assert "--out is required" in p.stderr
+
+
+def test_the_readme_first_lines_run_as_written(tmp_path):
+    """The README's "Six lines", run as a new user types them (with /tmp/ moved into a private
+    folder; the last line needs a real DexYCB tree): each exits 0, and they leave the report, the
+    browser site with its links, and a loader batch of 4."""
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = readme.split("## Six lines", 1)[1].split("```bash", 1)[1].split("```", 1)[0]
+    lines = [ln for ln in block.strip().splitlines() if "$DEX_YCB_DIR" not in ln]
+    assert len(lines) == 5, lines
+    env = {**os.environ, "PATH": os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]])}
+    out = []
+    for line in lines:
+        cmd = re.sub(r"\s+#.*$", "", line).replace("/tmp/", f"{tmp_path}/")
+        cmd = re.sub(r"^python ", f"{sys.executable} ", cmd)
+        p = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, env=env, cwd=tmp_path)
+        assert p.returncode == 0, (cmd, p.stderr[-2000:])
+        out.append(p.stdout)
+    assert (tmp_path / "s0-val" / "report" / "report.html").is_file() and (tmp_path / "site" / "index.html").is_file()
+    assert "index.html#" in (tmp_path / "s0-val" / "report" / "report.html").read_text()  # linked to the site
+    assert "torch.Size([4, 21, 3])" in out[-1]
