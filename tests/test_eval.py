@@ -299,3 +299,29 @@ def test_point_errors_over_a_batch_are_per_point():
     by_hand = np.array([[np.sqrt(sum((a[n, k, i] - b[n, k, i]) ** 2 for i in range(3))) for k in range(21)]
                         for n in range(5)])
     np.testing.assert_allclose(metrics.point_errors(a, b), by_hand, rtol=1e-12)
+
+
+def test_grid_inside_two_stacked_boxes_point_by_point():
+    """Two disjoint boxes one above the other (a column under both crosses four faces: outside),
+    their horizontal faces first in the face list; every grid point against the boxes' own
+    inequalities."""
+    import trimesh
+
+    boxes = []
+    for z0 in (0.0, 0.03):
+        b = trimesh.creation.box(extents=(0.02, 0.02, 0.01))
+        b.apply_translation((0.0, 0.0, z0))
+        boxes.append(b)
+    mesh = trimesh.util.concatenate(boxes)
+    order = np.argsort(-np.abs(mesh.face_normals[:, 2]), kind="stable")  # horizontal faces first
+    faces = np.asarray(mesh.faces)[order]
+    off = 1e-3 * np.sqrt(2)  # off the faces' edges and planes
+    xs = np.arange(-0.015, 0.015, 0.002) + off
+    ys = np.arange(-0.015, 0.015, 0.002) + off / 2
+    zs = np.arange(-0.01, 0.045, 0.002) + off / 3
+    got = metrics.grid_inside(mesh.vertices, faces, xs, ys, zs)
+    X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")
+    inside_xy = (np.abs(X) < 0.01) & (np.abs(Y) < 0.01)
+    expected = inside_xy & ((np.abs(Z) < 0.005) | (np.abs(Z - 0.03) < 0.005))
+    assert expected.sum() > 100 and (inside_xy & (Z < -0.005)).sum() > 0  # points below both boxes
+    np.testing.assert_array_equal(got, expected)
