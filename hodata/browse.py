@@ -40,7 +40,7 @@ from hodata import geometry
 from hodata.conventions import BONES, JOINT_NAMES
 from hodata.errors import UsageError
 from hodata.output import Output
-from hodata.visualize import object_points_in_image
+from hodata.visualize import evenly_spaced, object_points_in_image
 
 STATIC = ("index.html", "sample.html", "browse.js", "browse.css")
 # index columns that are bookkeeping, not something to filter by
@@ -175,7 +175,7 @@ def build_site(dirs, dest, samples: int = 500) -> dict:
         raise UsageError(f"--out {dest}: not empty and not a browse site; give a new folder")
     data, rows = table(outputs)
     n = len(rows)
-    chosen = sorted({round(i * (n - 1) / max(samples - 1, 1)) for i in range(min(samples, n))}) if n and samples else []
+    chosen = evenly_spaced(n, samples)
     if (dest / "samples").is_dir():
         shutil.rmtree(dest / "samples")
     (dest / "samples").mkdir(parents=True, exist_ok=True)

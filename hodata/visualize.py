@@ -37,6 +37,15 @@ def read_sample(out, key: str | None = None, index: int | None = None) -> schema
         raise UsageError(f"{key}: damaged ({type(e).__name__}: {e}); run hodata verify") from None
 
 
+def evenly_spaced(n: int, k: int) -> list[int]:
+    """``min(k, n)`` indices spread evenly over ``range(n)`` (first and last included)."""
+    if n <= 0 or k <= 0:
+        return []
+    if k >= n:
+        return list(range(n))
+    return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
+
+
 def object_points_in_image(sample: schema.Sample, objects) -> np.ndarray | None:
     """(n, 2) pixels of the object table's surface points under the sample's object pose (those
     in front of the camera), or None when the sample has no posed object in ``objects``."""

@@ -92,6 +92,15 @@ def test_a_sample_view_draws_the_projections_computed_here(outs, site):
     assert len(posed["faces"]) > 0 and max(max(f) for f in posed["faces"]) < len(posed["verts"])
 
 
+def test_more_views_asked_than_rows_gives_every_row_a_view(outs, tmp_path):
+    from hodata import browse
+
+    n = len(pq.read_table(outs[1] / "index.parquet", columns=["key"]))
+    r = browse.build_site([outs[1]], tmp_path / "site", samples=n + 100)
+    assert r["views"] == n and _rows(tmp_path / "site")["views"] == list(range(n))
+    assert len(list((tmp_path / "site" / "samples").glob("*.js"))) == n
+
+
 def test_browse_usage_errors_are_one_line(outs, tmp_path):
     p = run_hodata("browse", outs[0], check=2)
     assert "--out" in p.stderr and "Traceback" not in p.stderr

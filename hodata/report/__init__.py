@@ -44,8 +44,7 @@ def build_report(dirs, out_dir, *, samples: int = DEFAULT_SAMPLES, browse: str |
         raise UsageError(f"--out {out}: not writable ({e.strerror})") from None
     plots = make_plots(stats, out)
     if samples:
-        from hodata.report.numbers import evenly_spaced
-        from hodata.visualize import grid_picture, write_picture
+        from hodata.visualize import evenly_spaced, grid_picture, write_picture
 
         for i, (d, s) in enumerate(zip(dirs, stats)):
             keys = s["sampled_keys"]

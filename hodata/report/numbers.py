@@ -18,6 +18,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from hodata import conventions, schema
+from hodata.visualize import evenly_spaced
 
 # Categorical columns with at most this many values get a bar plot (all go into stats.json).
 MAX_BAR_CATEGORIES = 60
@@ -160,15 +161,6 @@ def shared_edges(deriveds: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]
 
 
 # --- what only the samples hold -------------------------------------------------------------------
-def evenly_spaced(n: int, k: int) -> list[int]:
-    """``min(k, n)`` indices spread evenly over ``range(n)`` (first and last included)."""
-    if n <= 0 or k <= 0:
-        return []
-    if k >= n:
-        return list(range(n))
-    return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
-
-
 def sampled_keys(table, k: int, shards: int = SAMPLE_SHARDS) -> list[str]:
     """``k`` keys spread evenly over the rows of at most ``shards`` shards, themselves spread
     evenly over the output (first and last included): a full dataset's report reads a few
