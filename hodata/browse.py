@@ -40,7 +40,7 @@ from hodata import geometry
 from hodata.conventions import BONES, JOINT_NAMES
 from hodata.errors import UsageError
 from hodata.output import Output
-from hodata.visualize import evenly_spaced, object_points_in_image
+from hodata.visualize import evenly_spaced, object_points_in_image, output_label
 
 STATIC = ("index.html", "sample.html", "browse.js", "browse.css")
 # index columns that are bookkeeping, not something to filter by
@@ -54,7 +54,7 @@ def _static(name: str) -> bytes:
 
 
 def _label(out: Output) -> str:
-    return f"{out.dataset}/{out.preset}"
+    return output_label(out.dataset, out.preset)
 
 
 def table(outputs: list[Output]) -> tuple[dict, list[tuple[Output, str]]]:

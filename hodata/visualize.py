@@ -37,6 +37,12 @@ def read_sample(out, key: str | None = None, index: int | None = None) -> schema
         raise UsageError(f"{key}: damaged ({type(e).__name__}: {e}); run hodata verify") from None
 
 
+def output_label(dataset, preset) -> str:
+    """How the sample browser's table names an output ("dexycb/s0-train"); the report's links
+    filter that table by it."""
+    return f"{dataset}/{preset}"
+
+
 def evenly_spaced(n: int, k: int) -> list[int]:
     """``min(k, n)`` indices spread evenly over ``range(n)`` (first and last included)."""
     if n <= 0 or k <= 0:

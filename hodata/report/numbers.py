@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from hodata import conventions, schema
-from hodata.visualize import evenly_spaced
+from hodata.visualize import evenly_spaced, output_label
 
 # Categorical columns with at most this many values get a bar plot (all go into stats.json).
 MAX_BAR_CATEGORIES = 60
@@ -216,12 +216,12 @@ def joint_stats(output, keys: list[str]) -> dict:
 
 
 # --- one output ---------------------------------------------------------------------------
-def output_stats(out, edges: dict | None = None, samples: int = 0, _loaded=None) -> dict:
+def output_stats(out, edges: dict | None = None, samples: int = 0, _loaded=None, _derived_values=None) -> dict:
     """Every number of one output's report. ``edges``: bin edges by quantity (default: fitted
     to this output alone); ``samples``: how many samples to read from the shards for the joint
     distributions (0: the index and manifest only)."""
     manifest, table, output = _loaded or _load(out)
-    derived = _derived(table)
+    derived = _derived(table) if _derived_values is None else _derived_values
     edges = edges or shared_edges([derived])
     cols = set(table.column_names)
     n = table.num_rows if "key" in cols else 0
@@ -265,8 +265,8 @@ def output_stats(out, edges: dict | None = None, samples: int = 0, _loaded=None)
     picked = sampled_keys(table, samples)
     return {
         "dir": str(out), "label": label(manifest, out), "dataset": manifest.get("dataset"),
-        "dataset_version": manifest.get("dataset_version"), "browse_label": f"{manifest.get('dataset')}/"
-                                                                          f"{manifest.get('preset')}",
+        "dataset_version": manifest.get("dataset_version"),
+        "browse_label": output_label(manifest.get("dataset"), manifest.get("preset")),
         "preset": manifest.get("preset"), "official_size": manifest.get("official_size"),
         "source_root": manifest.get("source_root"), "tool_version": manifest.get("tool_version"),
         "mano_files": bool(options.get("mano_files")), "mano_capable": _mano_capable(manifest.get("dataset")),
@@ -287,8 +287,9 @@ def output_stats(out, edges: dict | None = None, samples: int = 0, _loaded=None)
 def all_stats(dirs, samples: int = 0) -> list[dict]:
     """The statistics of several outputs, with shared bin edges."""
     loaded = [_load(d) for d in dirs]
-    edges = shared_edges([_derived(t) for _, t, _ in loaded])
-    return [output_stats(d, edges, samples, _loaded=ld) for d, ld in zip(dirs, loaded)]
+    deriveds = [_derived(t) for _, t, _ in loaded]  # once each: for the shared edges and the histograms
+    edges = shared_edges(deriveds)
+    return [output_stats(d, edges, samples, _loaded=ld, _derived_values=dv) for d, ld, dv in zip(dirs, loaded, deriveds)]
 
 
 def _mano_capable(dataset) -> bool:

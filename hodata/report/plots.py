@@ -89,11 +89,17 @@ def _legend(ax):
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
 
 
+def _slot(x, i: int, n: int):
+    """Centres and width of series ``i`` of ``n`` bars side by side at categories ``x``."""
+    width = 0.8 / max(1, n)
+    return x + i * width - 0.4 + width / 2, width
+
+
 def _grouped_bars(ax, categories, series: dict[str, list[float]], colours):
-    width = 0.8 / max(1, len(series))
     x = np.arange(len(categories))
     for i, (name, vals) in enumerate(series.items()):
-        ax.bar(x + i * width - 0.4 + width / 2, vals, width, label=name, color=colours[i])
+        pos, width = _slot(x, i, len(series))
+        ax.bar(pos, vals, width, label=name, color=colours[i])
     ax.set_xticks(x)
     ax.set_xticklabels(categories, rotation=60, ha="right", fontsize=7)
     if len(series) > 1:
@@ -174,12 +180,11 @@ def make_plots(stats: list[dict], out_dir: Path) -> dict[str, Path]:
     flags = list(schema.FLAGS)
     fig, (ax,) = _figure(7, 3.4)
     _grouped_bars(ax, flags, {s["label"]: [s["flags"].get(f, 0.0) for f in flags] for s in stats}, colours)
-    width = 0.8 / max(1, len(stats))
     for i, s in enumerate(stats):  # an empty bar says why it is empty
         for x, f in enumerate(flags):
             why = flag_reason(s, f)
             if why:
-                ax.text(x + i * width - 0.4 + width / 2, 0.02, "none: " + why.split(":")[0].split(" (")[0],
+                ax.text(_slot(x, i, len(stats))[0], 0.02, "none: " + why.split(":")[0].split(" (")[0],
                         rotation=90, ha="center", va="bottom", fontsize=6, color=colours[i])
     ax.set_ylim(0, 1.05)
     _percent(ax.yaxis)
@@ -212,11 +217,10 @@ def make_plots(stats: list[dict], out_dir: Path) -> dict[str, Path]:
     if sampled:
         fig, (ax,) = _figure(9, 3.4)
         series = [(s, side, c) for s, c in sampled for side in SIDES if side in s["joints"]["distance_mm"]]
-        width = 0.8 / len(series)
         x = np.arange(1, len(JOINT_NAMES))  # the wrist is 0 mm from itself
         for k, (s, side, colour) in enumerate(series):
             d = s["joints"]["distance_mm"][side]
-            pos = x + k * width - 0.4 + width / 2
+            pos, width = _slot(x, k, len(series))
             med, q1, q3 = (np.asarray(d[p])[1:] for p in ("p50", "p25", "p75"))
             lo, hi = np.asarray(d["p5"])[1:], np.asarray(d["p95"])[1:]
             ax.vlines(pos, lo, hi, color=colour, linewidth=0.8, linestyle=SIDE_STYLE[side])
