@@ -11,11 +11,10 @@ from __future__ import annotations
 import base64
 import html
 import json
-import os
 from pathlib import Path
 from urllib.parse import quote
 
-from hodata import remote, schema
+from hodata import schema
 from hodata.report.numbers import ALL_HISTOGRAMS, HISTOGRAMS, MAX_BAR_CATEGORIES, OPTIONAL_HISTOGRAMS, \
     POSE_HISTOGRAMS, flag_reason
 from hodata.report.plots import caption
@@ -61,9 +60,11 @@ class Links:
     def __init__(self, site: str | None, report_dir: Path):
         self.base = None
         if site:
-            if remote.is_url(site):
+            if "://" in site:
                 self.base = site.rstrip("/") + "/index.html"
             else:  # a folder: relative to the report, so the pair can move together
+                import os
+
                 self.base = quote(os.path.relpath(Path(site).resolve() / "index.html", report_dir.resolve()))
 
     def href(self, stats: dict, **filters) -> str | None:
