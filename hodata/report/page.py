@@ -60,7 +60,7 @@ class Links:
     def __init__(self, site: str | None, report_dir: Path):
         self.base = None
         if site:
-            if "://" in site:
+            if "://" in site:  # any URL, file:// included (remote.is_url leaves file:// out)
                 self.base = site.rstrip("/") + "/index.html"
             else:  # a folder: relative to the report, so the pair can move together
                 import os
