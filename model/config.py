@@ -70,6 +70,13 @@ class ModelConfig:
     # false lets the gradient through (the first implementation; measured to raise the held-out
     # hand error in every seed, model/README.md).
     detach_meshes: bool = True
+    # The estimates before the last exchange iteration (the hand before any message, each further
+    # hand and object but the final ones) are supervised too, each with this weight times the
+    # final estimate's loss terms; 0 supervises only the final meshes. The paper is silent; with
+    # only the final meshes supervised the exchange left the held-out hand error above the
+    # no-exchange model's (model/README.md): the hand branch's encoder learnt a feature that
+    # needs the message, and the message carries the object branch's errors.
+    iteration_loss_weight: float = 1.0
     feature_size: int = 512          # size of r: ResNet-18's pooled feature, so 512 is the only value
     mano_hidden: tuple = (1024, 256)
     # How the hand estimator regresses MANO's global rotation: "axis_angle" (3 values, fed to

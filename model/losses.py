@@ -90,13 +90,23 @@ def total_loss(out: dict, batch: dict, cfg) -> tuple[torch.Tensor, dict]:
     w = cfg.loss_weights
     terms = hand_losses(out["hand"], batch)
     terms["object"] = object_loss(out["obj"], batch)
-    rec = sum(w.get(k, 1.0) * v for k, v in terms.items())
+    rec = final = sum(w.get(k, 1.0) * v for k, v in terms.items())
     stats = {}
+    iw = float(getattr(cfg, "iteration_loss_weight", 0.0))
+    if iw and (out.get("earlier_hands") or out.get("earlier_objs")):
+        # each branch's earlier estimates weigh, on average, iteration_loss_weight x its final one
+        earlier = 0.0
+        for hand in out.get("earlier_hands") or []:
+            earlier = earlier + sum(w.get(k, 1.0) * v for k, v in hand_losses(hand, batch).items()) / len(out["earlier_hands"])
+        for obj in out.get("earlier_objs") or []:
+            earlier = earlier + w.get("object", 1.0) * object_loss(obj, batch) / len(out["earlier_objs"])
+        rec = rec + iw * earlier
+        stats["earlier_iterations"] = earlier.detach()
     if out["phi_hand"] is not None and w.get("asso", 0):
         P = association_matrix(out["phi_hand"], out["phi_obj"], cfg.asso_temperature, cfg.asso_scaled)
         asso = associative_loss(None, None, cfg.object_classes, P=P)
         terms["asso"] = asso
-        stats = association_stats(P)
+        stats.update(association_stats(P))
         phis = [out["phi_hand"], out["phi_obj"]]
         weight = torch.as_tensor(float(w["asso"]), device=asso.device)
         if torch.is_grad_enabled() and asso.requires_grad:
@@ -109,7 +119,7 @@ def total_loss(out: dict, batch: dict, cfg) -> tuple[torch.Tensor, dict]:
         total = rec + weight * asso
     else:
         total = rec
-    # the reconstruction terms alone, in mm²: what a progress line shows (the balanced weight of
+    # the final estimates' reconstruction terms alone, in mm²: what a progress line shows (the balanced weight of
     # L_asso can reach 1e6, so the weighted sum says little about how the fit goes)
-    stats["reconstruction"] = rec.detach()
+    stats["reconstruction"] = final.detach()
     return total, {**{k: v.detach() for k, v in terms.items()}, **stats}

@@ -221,11 +221,15 @@ class CollaborativeNet(nn.Module):
         hand = self.hme(r_hand)
         h_hand = h_obj = None
         read = (lambda v: v.detach()) if cfg.detach_meshes else (lambda v: v)
+        hands, objs = [], []  # the estimates before the final ones, for iteration_loss_weight
         for t in range(cfg.iterations):
+            hands.append(hand)
             phi_hand, h_hand = self.gconv_hand(read(hand["verts"]), h_hand)    # a. over the hand's own vertices
             r_o = (r_o if current else r_obj0) + self.gate_hand * phi_hand     # b
             obj = self.ome(r_o, iteration=t)                                    # c
+            objs.append(obj)
             phi_obj, h_obj = self.gconv_obj(read(obj["verts"]), h_obj)         # d
             r_h = (r_h if current else r_hand) + self.gate_obj * phi_obj       # e
             hand = self.hme(r_h)
-        return {"hand": hand, "obj": obj, "phi_hand": phi_hand, "phi_obj": phi_obj}
+        return {"hand": hand, "obj": obj, "phi_hand": phi_hand, "phi_obj": phi_obj,
+                "earlier_hands": hands, "earlier_objs": objs[:-1]}

@@ -324,6 +324,7 @@ def evaluate(net, loader, device, max_batches: int | None = None, contact: bool 
 
 
 LOSS_UNITS = {"loss": "weighted sum", "reconstruction": "mm², hand + object", "hand_joints": "mm²", "hand_verts": "mm²", "object": "mm² (Chamfer)",
+              "earlier_iterations": "mm², the estimates before the final ones (iteration_loss_weight)",
               "asso": "unitless, before its weight"}
 
 

@@ -141,10 +141,61 @@ def test_asso_balance_and_share_set_the_gradient_share(mano_right, batch):
     cfg = ModelConfig(object_classes=20, asso_balance="fixed", loss_weights={"asso": 7.0})
     total, stats = total_loss(out, batch, cfg)
     assert float(stats["asso_weight"]) == 7.0
-    assert float(total) == pytest.approx(float(stats["reconstruction"] + 7.0 * stats["asso"]), rel=1e-5)
+    earlier = float(stats.get("earlier_iterations", 0.0)) * cfg.iteration_loss_weight
+    assert float(total) == pytest.approx(float(stats["reconstruction"] + earlier + 7.0 * stats["asso"]), rel=1e-5)
     cfg = ModelConfig(object_classes=20, loss_weights={"asso": 0.0})  # weight 0: the term is off
     total, stats = total_loss(out, batch, cfg)
-    assert "asso" not in stats and float(total) == pytest.approx(float(stats["reconstruction"]), rel=1e-6)
+    earlier = float(stats.get("earlier_iterations", 0.0)) * cfg.iteration_loss_weight
+    assert "asso" not in stats and float(total) == pytest.approx(float(stats["reconstruction"]) + earlier, rel=1e-6)
+
+
+def _squared_chamfer_by_loops(a, b) -> float:
+    """Mean squared nearest-neighbour distance a -> b plus b -> a, by numpy broadcasting."""
+    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    return float(d.min(1).mean() + d.min(0).mean())
+
+
+def test_iteration_loss_weight_supervises_the_estimates_before_the_final_ones(mano_right, batch):
+    """P = 2: the hands before each message (two) and the object of the first iteration are
+    supervised with iteration_loss_weight x the mean of their terms, computed here by numpy from
+    a pass done by hand; weight 0 leaves the final estimates' terms alone."""
+    net = _net(mano_right, iterations=2, exchange_gate_init=0.5).eval()
+    with torch.no_grad():
+        net.hme.pose.weight.normal_(0.0, 1e-2)  # hands that differ from iteration to iteration
+        out = net(batch["image"])
+        x = batch["image"]
+        r_h, r_o = net.enc_hand(x), net.enc_obj(x)
+        hands = [net.hme(r_h)]
+        phi, hh = net.gconv_hand(hands[0]["verts"], None)
+        r_o = r_o + net.gate_hand * phi
+        obj0 = net.ome(r_o, iteration=0)
+        phi_o, _ = net.gconv_obj(obj0["verts"], None)
+        hands.append(net.hme(r_h + net.gate_obj * phi_o))
+    mm = 1000.0
+    root = batch["root3d"].numpy()
+    gt_j = batch["joints3d_rel"].numpy() * mm
+    gt_v = (batch["hand_verts"].numpy() - root[:, None]) * mm
+    gt_o = (batch["obj_points"].numpy() - root[:, None]) * mm
+    has_j = batch["has_hand3d"].numpy() > 0
+    has_v = (batch["has_hand_verts"].numpy() * batch["has_root3d"].numpy()) > 0
+    has_o = (batch["has_obj_points"].numpy() * batch["has_root3d"].numpy()) > 0
+    assert has_j.any() and has_o.any()
+    hand_terms = []
+    for hand in hands:
+        j = ((hand["joints"].numpy() * mm - gt_j) ** 2).sum(-1).mean(-1)
+        v = ((hand["verts"].numpy() * mm - gt_v) ** 2).sum(-1).mean(-1)
+        hand_terms.append(j[has_j].mean() + (v[has_v].mean() if has_v.any() else 0.0))
+    chamfer = np.mean([_squared_chamfer_by_loops(obj0["verts"][i].numpy() * mm, gt_o[i])
+                       for i in range(len(gt_o)) if has_o[i]])
+    expected = np.mean(hand_terms) + chamfer
+    base = ModelConfig(object_classes=20, loss_weights={"asso": 0.0}, iteration_loss_weight=0.0)
+    total0, stats0 = total_loss(out, batch, base)
+    assert "earlier_iterations" not in stats0 and float(total0) == pytest.approx(float(stats0["reconstruction"]), rel=1e-6)
+    cfg = ModelConfig(object_classes=20, loss_weights={"asso": 0.0}, iteration_loss_weight=0.5)
+    total, stats = total_loss(out, batch, cfg)
+    assert float(stats["earlier_iterations"]) == pytest.approx(expected, rel=1e-4)
+    assert float(total) == pytest.approx(float(total0) + 0.5 * expected, rel=1e-4)
+    assert float(stats["reconstruction"]) == pytest.approx(float(stats0["reconstruction"]), rel=1e-6)
 
 
 def test_asso_scaled_divides_raw_products_by_sqrt_d():

@@ -125,6 +125,7 @@ COVERAGE = {
     ("model", "message_width"): ["test_model_options.py::test_sizes_follow_feature_hidden_message_width_and_spiral_length"],
     ("model", "message_into"): ["test_model_options.py::test_message_into_encoder_adds_every_message_to_the_encoder_feature"],
     ("model", "detach_meshes"): ["test_model_options.py::test_detach_meshes_decides_whether_a_branch_loss_reaches_the_other_branch"],
+    ("model", "iteration_loss_weight"): ["test_model_options.py::test_iteration_loss_weight_supervises_the_estimates_before_the_final_ones"],
     ("model", "feature_size"): ["test_model_options.py::test_atlas_points_picks_the_icosphere_and_feature_size_is_refused_unless_512"],
     ("model", "mano_hidden"): ["test_model_options.py::test_sizes_follow_feature_hidden_message_width_and_spiral_length"],
     ("model", "global_rotation"): ["test_model_options.py::test_global_rotation_6d_is_the_same_hand_as_that_axis_angle"],
