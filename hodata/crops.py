@@ -53,9 +53,13 @@ def crop_transform(sample: schema.Sample, cfg, rng: np.random.Generator | None):
         theta = float(rng.uniform(-cfg.rotation, cfg.rotation))
     R = _rot_z(theta)
     K = a["intrinsics"].astype(np.float64)
-    H = K @ R @ np.linalg.inv(K) if theta else np.eye(3)
-    c = H @ np.array([centre[0], centre[1], 1.0])
     s = cfg.crop_size / side
+    if not theta:  # H is the identity: the same values without the products by it
+        c = centre
+        M = np.array([[s, 0.0, -s * (c[0] - side / 2)], [0.0, s, -s * (c[1] - side / 2)], [0.0, 0.0, 1.0]])
+        return M[:2], R, M @ K
+    H = K @ R @ np.linalg.inv(K)
+    c = H @ np.array([centre[0], centre[1], 1.0])
     M = np.array([[s, 0.0, -s * (c[0] - side / 2)], [0.0, s, -s * (c[1] - side / 2)], [0.0, 0.0, 1.0]])
     return (M @ H)[:2], R, M @ K
 
@@ -222,6 +226,9 @@ def batch_targets(samples: list, pixels: list[dict], objects: list, cfg, point_r
     K = np.stack([p["K"] for p in pixels])
     flipped = np.array([p["flipped"] for p in pixels])
     mirror = np.where(flipped[:, None, None], np.array([-1.0, 1.0, 1.0]), 1.0)  # (B, 1, 3)
+    # (X @ RT) * mirror == X @ (RT * mirror) bit for bit: the mirror only flips signs, which is
+    # exact, and one product over the (B, 778, 3) vertices is saved
+    RTm = RT * mirror
 
     def stacked(name):
         return np.stack([s.arrays[name] for s in samples], dtype=np.float64)
@@ -237,7 +244,7 @@ def batch_targets(samples: list, pixels: list[dict], objects: list, cfg, point_r
     moved = j2 @ A[:, :2, :2].transpose(0, 2, 1) + A[:, None, :2, 2]
     moved = np.where(flipped[:, None, None], moved * [-1.0, 1.0] + [S - 1, 0.0], moved)
     j2 = np.where(has_j3[:, None, None], projected, np.where(j2_finite[:, None, None], moved, j2))
-    verts = (stacked("hand_verts") @ RT) * mirror
+    verts = stacked("hand_verts") @ RTm
 
     obj_pts = np.zeros((B, P, 3))
     has_obj = np.zeros(B, bool)
@@ -247,9 +254,11 @@ def batch_targets(samples: list, pixels: list[dict], objects: list, cfg, point_r
             pick = rng.choice(len(pts), size=P, replace=len(pts) < P)
             obj_pts[i] = pts[pick]
             has_obj[i] = True
-    if has_obj.any():
+    if has_obj.all():  # the whole batch without the masked copies
+        obj_pts = geometry.transform_points(stacked("obj_pose"), obj_pts) @ RTm
+    elif has_obj.any():
         posed = geometry.transform_points(stacked("obj_pose")[has_obj], obj_pts[has_obj])
-        obj_pts[has_obj] = (posed @ RT[has_obj]) * mirror[has_obj]
+        obj_pts[has_obj] = posed @ RTm[has_obj]
 
     mano_to_cam = stacked("mano_to_cam")
     turn = np.zeros((B, 4, 4))

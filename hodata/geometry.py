@@ -18,7 +18,8 @@ def transform_points(T, points) -> np.ndarray:
     points (B, N, 3)."""
     T = np.asarray(T, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64)
-    return pts @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
+    # numpy's stacked matmul is several times faster on a contiguous right-hand side
+    return pts @ np.ascontiguousarray(np.swapaxes(T[..., :3, :3], -1, -2)) + T[..., None, :3, 3]
 
 
 def invert_rigid(T) -> np.ndarray:

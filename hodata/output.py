@@ -21,6 +21,7 @@ evaluation and the benchmarks.
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,6 +173,11 @@ class Output:
     _objects: object = field(default=None, repr=False)
     _keys: dict | None = field(default=None, repr=False)
     _offsets: dict = field(default_factory=dict, repr=False)
+    # (process id, {shard file: open descriptor}) for the shards in ``_offsets``: a sample read by
+    # offset is then one pread, not an open, seek, read and close (measured 14 µs against 35–43 µs
+    # a sample). Descriptors belong to the process that opened them; another process (a spawned
+    # worker, which gets a pickled copy) opens its own.
+    _descriptors: tuple = field(default=(0, None), repr=False)
     cache: object = field(default=None, repr=False)  # hodata.remote.ShardCache of a remote output
     _files: dict = field(default_factory=dict, repr=False)   # remote output: name -> fetched local copy
     _folder: Path | None = field(default=None, repr=False)   # where those copies are
@@ -333,27 +339,49 @@ class Output:
 
     def member_offsets(self, shard) -> dict:
         """key -> {field: (offset, size)} of a shard (kept for the last ``OFFSET_TABLES_KEPT`` shards read)."""
+        return self._shard_offsets(shard)[1]
+
+    def _shard_offsets(self, shard) -> tuple[Path, dict]:
         from hodata import tario
 
         path = self.shard_file(shard)
         table = self._offsets.pop(path, None)  # least recently used first: epoch sampling reads a
         if table is None:                      # block's shards (a few dozen at most) in turn
             if len(self._offsets) >= OFFSET_TABLES_KEPT:
-                self._offsets.pop(next(iter(self._offsets)))
+                gone = next(iter(self._offsets))
+                self._offsets.pop(gone)
+                self._close_descriptor(gone)
             table = tario.sample_offsets(path)
         self._offsets[path] = table
-        return table
+        return path, table
+
+    def _descriptor(self, path: Path) -> int:
+        """An open descriptor of a shard file in ``_offsets``, this process's own."""
+        pid, fds = self._descriptors
+        if pid != os.getpid() or fds is None:
+            fds = {}
+            self._descriptors = (os.getpid(), fds)
+        fd = fds.get(path)
+        if fd is None:
+            fd = fds[path] = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        return fd
+
+    def _close_descriptor(self, path: Path) -> None:
+        pid, fds = self._descriptors
+        if pid == os.getpid() and fds and path in fds:
+            os.close(fds.pop(path))
 
     def fields(self, key: str, shard=None) -> dict[str, bytes]:
         """The raw members of one sample ({field: bytes}), read by offset."""
         from hodata import tario
 
         shard = shard or self.shard_of(key)
-        members = self.member_offsets(shard).get(key)
+        path, table = self._shard_offsets(shard)
+        members = table.get(key)
         if members is None:
             raise UsageError(f"{key}: listed in the index but not readable in {Path(str(shard)).name} "
                              "(damaged shard?)")
-        return tario.read_members(self.shard_file(shard), members)
+        return tario.read_members(path, members, self._descriptor(path))
 
     def sample(self, key: str):
         """One decoded sample (``hodata.schema.Sample``)."""

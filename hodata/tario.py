@@ -11,6 +11,7 @@ the loader.
 
 from __future__ import annotations
 
+import os
 import tarfile
 import zlib
 from pathlib import Path
@@ -183,17 +184,21 @@ def sample_offsets(path: Path) -> dict[str, dict[str, tuple[int, int]]]:
     return table
 
 
-def read_members(path: Path, members: dict[str, tuple[int, int]]) -> dict[str, bytes]:
+def read_members(path: Path, members: dict[str, tuple[int, int]], fd: int | None = None) -> dict[str, bytes]:
     """{field: bytes} of one sample from its ``sample_offsets`` entry. A sample's members lie
     together in its shard (headers between them), so the whole span is read at once and sliced:
-    one read a sample instead of one per member (the by-offset reads of epoch sampling)."""
+    one read a sample instead of one per member (the by-offset reads of epoch sampling).
+    ``fd``: an open descriptor of ``path`` to read with (one pread), instead of opening it."""
     if not members:
         return {}
     lo = min(off for off, _ in members.values())
     hi = max(off + size for off, size in members.values())
-    with open(path, "rb") as f:
-        f.seek(lo)
-        span = f.read(hi - lo)
+    if fd is not None:
+        span = os.pread(fd, hi - lo, lo)
+    else:
+        with open(path, "rb") as f:
+            f.seek(lo)
+            span = f.read(hi - lo)
     out = {}
     for field, (off, size) in members.items():
         if off + size - lo > len(span):

@@ -207,3 +207,42 @@ def test_eval_blocks_cover_every_sample_once_for_any_world_size(n, world):
     blocks = [block_of(r, world, n) for r in range(world)]
     assert sum(blocks, []) == list(range(n))  # contiguous, in order, nothing left to no rank
     assert max(map(len, blocks)) - min(map(len, blocks)) <= 1
+
+
+def _fields_in_a_fresh_process(output, keys, queue):
+    queue.put([output.fields(k) for k in keys])
+
+
+def test_samples_read_by_offset_are_the_tar_members_across_evictions_and_processes(out160, monkeypatch):
+    """Output.fields reads a sample with one pread on a descriptor it keeps per shard: the bytes
+    are the tar's members (read here by tarfile) while the offset tables and their descriptors
+    are evicted (one kept), none leaks, and a spawned process given the Output opens its own."""
+    import multiprocessing
+    import os
+    import tarfile
+
+    from hodata import output as output_module
+    from hodata.output import Output
+
+    expected = {}
+    for tar in sorted(out160.glob("*.tar")):
+        with tarfile.open(tar) as tf:
+            for m in tf.getmembers():
+                key, field = m.name.split(".", 1)
+                expected.setdefault(key, {})[field] = tf.extractfile(m).read()
+    assert len({k.split("_")[-2] for k in expected}) > 1 and len(list(out160.glob("*.tar"))) >= 4
+    monkeypatch.setattr(output_module, "OFFSET_TABLES_KEPT", 1)
+    o = Output.open(out160)
+    keys = sorted(expected)[::7] + sorted(expected)[::-5]  # back and forth over the shards
+    before = len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else None
+    for k in keys:
+        assert o.fields(k) == expected[k], k
+    if before is not None:  # every descriptor but the kept shard's is closed again
+        assert len(os.listdir("/proc/self/fd")) <= before + 1
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_fields_in_a_fresh_process, args=(o, keys[:6], q))
+    p.start()
+    got = q.get(timeout=120)
+    p.join(60)
+    assert got == [expected[k] for k in keys[:6]]
