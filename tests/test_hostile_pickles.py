@@ -148,3 +148,56 @@ def test_a_mano_file_with_a_forged_array_is_refused(tmp_path):
     p = run_hodata("convert", "--dataset", "dexycb", "--root", tmp_path, "--split", "s0-train", "--out",
                    tmp_path / "o", "--mano-dir", d)
     assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+class _Encode:
+    """Pickles as _codecs.encode(text, codec): how protocol 2 writes bytes, and a way to reach
+    any codec (zlib, bz2, ...) from a pickle."""
+
+    def __init__(self, text, codec):
+        self.text, self.codec = text, codec
+
+    def __reduce__(self):
+        import codecs
+
+        return (codecs.encode, (self.text, self.codec))
+
+
+def test_the_unpickler_encodes_latin1_only():
+    raw = bytes(range(256))
+    assert safe_pickle.loads(pickle.dumps(raw, protocol=2)) == raw  # protocol 2 writes bytes this way
+    for name in ("latin1", "latin-1", "Latin_1", "ISO-8859-1", "iso8859_1"):
+        assert safe_pickle.loads(pickle.dumps(_Encode("\xe9t\xe9", name), protocol=2)) == b"\xe9t\xe9", name
+    for name in ("utf-8", "zlib_codec", "rot13", "latin2", "cp1252"):
+        with pytest.raises(safe_pickle.UnsafePickleError, match="codec"):
+            safe_pickle.loads(pickle.dumps(_Encode("abc", name), protocol=2))
+
+
+@pytest.mark.parametrize("dtype", ["f4", "<f8", ">i2", "u1", "|b1", "c16", "S3", "<U5"])
+def test_plain_dtypes_pass_and_arrays_of_them_load(dtype):
+    dt = np.dtype(dtype)
+    assert safe_pickle.check_dtype(dt) is dt
+    a = np.zeros(3, dt)
+    np.testing.assert_array_equal(safe_pickle.loads(pickle.dumps(a, protocol=2)), a)
+
+
+@pytest.mark.parametrize("dtype, words", [
+    ("O", "not plain data"), ("V8", "not plain data"), ([("x", "f4"), ("y", "i4")], "not plain data"),
+    (("f4", (2,)), "not plain data"), ("M8[s]", "not plain data"), ("m8[s]", "not plain data"),
+])
+def test_dtypes_that_are_not_plain_data_are_refused_also_inside_a_pickle(dtype, words):
+    dt = np.dtype(dtype)
+    with pytest.raises(safe_pickle.UnsafePickleError, match=words):
+        safe_pickle.check_dtype(dt)
+    if dt.hasobject or dt.subdtype is not None:
+        # an object array pickles its items, not a buffer (ForgedObjectArray covers the buffer
+        # form); numpy turns a subarray dtype into the array's shape, leaving plain float32
+        return
+    with pytest.raises(safe_pickle.UnsafePickleError):
+        safe_pickle.loads(pickle.dumps(np.zeros(2, dt), protocol=2))
+
+
+def test_check_dtype_refuses_what_is_not_a_dtype():
+    for bad in ("f4", np.float32, 4, None):
+        with pytest.raises(safe_pickle.UnsafePickleError, match="expected a numpy dtype"):
+            safe_pickle.check_dtype(bad)
