@@ -199,5 +199,5 @@ def test_dtypes_that_are_not_plain_data_are_refused_also_inside_a_pickle(dtype, 
 
 def test_check_dtype_refuses_what_is_not_a_dtype():
     for bad in ("f4", np.float32, 4, None):
-        with pytest.raises(safe_pickle.UnsafePickleError, match="expected a numpy dtype"):
+        with pytest.raises(safe_pickle.UnsafePickleError, match=f"expected a numpy dtype, got {type(bad).__name__}$"):
             safe_pickle.check_dtype(bad)
