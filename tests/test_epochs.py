@@ -246,3 +246,62 @@ def test_samples_read_by_offset_are_the_tar_members_across_evictions_and_process
     got = q.get(timeout=120)
     p.join(60)
     assert got == [expected[k] for k in keys[:6]]
+
+
+# --- the plan's stages one at a time (gaps a mutmut run over hodata/stream/plan.py showed) ----
+def test_each_stage_of_the_order_moves_with_the_seed_and_the_pass():
+    """The sample shuffle alone (one shard, one block), the shard shuffle alone (one-row shards,
+    blocks of 1): each is a permutation, not storage order, and another for another seed or pass."""
+    one_shard = [plan.shard_groups(np.zeros(50, np.int64))]
+    single_rows = [plan.shard_groups(np.arange(30))]
+    for groups, n, block in ((one_shard, 50, 50), (single_rows, 30, 1)):
+        orders = {(seed, p): plan.pass_order(groups, [n], seed=seed, pass_=p, block=block)[1].tolist()
+                  for seed, p in ((1, 0), (2, 0), (1, 1))}
+        for o in orders.values():
+            assert sorted(o) == list(range(n)) and o != list(range(n))
+        assert len({tuple(o) for o in orders.values()}) == 3, block
+
+
+def test_blocks_of_one_keep_each_shard_in_storage_order_and_a_last_short_block_is_shuffled_in_place():
+    ids = _shard_ids([3] * 10)
+    _, row = plan.pass_order([plan.shard_groups(ids)], [30], seed=4, pass_=0, block=1)
+    runs = row.reshape(10, 3)  # shards come whole, each in storage order
+    assert all(r[1] == r[0] + 1 and r[2] == r[0] + 2 and r[0] % 3 == 0 for r in runs)
+    out, row = plan.pass_order([plan.shard_groups(_shard_ids([25, 25]))], [50], seed=4, pass_=0, block=16)
+    assert sorted(row.tolist()) == list(range(50)) and out.dtype == np.int32 and set(out.tolist()) == {0}
+
+
+def test_a_fractional_part_is_exactly_its_count_and_its_own_subset_per_output_and_seed():
+    ids = _shard_ids([7, 3, 11, 5])  # unequal shards: the subset mask is sliced shard by shard
+    groups = plan.shard_groups(ids)
+    out, row = plan.pass_order([groups, groups], [13, 13], seed=3, pass_=0, block=8)
+    subsets = [sorted(row[out == i].tolist()) for i in (0, 1)]
+    assert all(len(s) == 13 == len(set(s)) and set(s) <= set(range(26)) for s in subsets)
+    assert subsets[0] != subsets[1]  # two outputs alike do not draw the same rows
+    out4, row4 = plan.pass_order([groups, groups], [13, 13], seed=4, pass_=0, block=8)
+    assert sorted(row4[out4 == 0].tolist()) != subsets[0]  # another seed, another subset
+
+
+def test_an_empty_output_takes_no_place_and_zero_entries_are_allowed():
+    groups = [plan.shard_groups(np.array([], np.int64)), plan.shard_groups(_shard_ids([5, 5]))]
+    assert plan.pass_counts([0, 10]) == [0, 10]
+    out, row = plan.pass_order(groups, [0, 10], seed=1, pass_=0, block=4)
+    assert set(out.tolist()) == {1} and sorted(row.tolist()) == list(range(10))
+    assert plan.pass_counts([10, 20], repeat=[1, 0]) == [10, 0]
+    assert plan.pass_counts([10, 30], weights=[0.5, 0.25]) == [27, 13]
+    assert plan.pass_counts([10, 30], choose=[1, 0]) == [1, 0]
+    for sizes, kw, words in (([10, 30], dict(choose=[0, 0]), "a pass of no samples"),
+                             ([10, 30], dict(weights=[0, 0]), r"weights \[0, 0\]: need a positive one"),
+                             ([10, 30], dict(repeat=[1, -1]), r"\[1, -1\]: need one non-negative number per output"),
+                             ([10], dict(repeat=[1], choose=[1]), "give one of weights, repeat and choose"),
+                             ([0, 10], dict(choose=[1, 1]), "an output without samples cannot be drawn from")):
+        with pytest.raises(ValueError, match=f"^{words}$"):
+            plan.pass_counts(sizes, **kw)
+
+
+def test_positions_after_steps_when_a_pass_is_whole_global_batches():
+    # 64 samples, 2 ranks x batch 8: four global batches a pass, nothing left over
+    assert plan.batches_in_pass(64, 0, 2, 8) == 4
+    assert plan.position_after(4, 64, 2, 8) == (1, 0)
+    assert plan.position_after(5, 64, 2, 8) == (1, 16)
+    assert plan.batches_in_pass(10, 12, 1, 1) == 0  # a start past the end holds no batch
