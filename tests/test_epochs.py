@@ -305,3 +305,6 @@ def test_positions_after_steps_when_a_pass_is_whole_global_batches():
     assert plan.position_after(4, 64, 2, 8) == (1, 0)
     assert plan.position_after(5, 64, 2, 8) == (1, 16)
     assert plan.batches_in_pass(10, 12, 1, 1) == 0  # a start past the end holds no batch
+    assert plan.position_after(3, 16, 2, 8) == (3, 0)  # one global batch a pass
+    with pytest.raises(ValueError, match=r"^a pass of 10 samples holds no batch of 2 x 8$"):
+        plan.position_after(3, 10, 2, 8)
