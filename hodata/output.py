@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -358,9 +359,12 @@ class Output:
     def _descriptor(self, path: Path) -> int:
         """An open descriptor of a shard file in ``_offsets``, this process's own."""
         pid, fds = self._descriptors
-        if pid != os.getpid() or fds is None:
+        if pid != os.getpid():  # none yet, or another process's (the default's pid 0 is no process)
             fds = {}
             self._descriptors = (os.getpid(), fds)
+            # an Output dropped while shards are open (visualize opens one per sample read)
+            # closes them, not only those its offset table evicts
+            weakref.finalize(self, _close_all, fds)
         fd = fds.get(path)
         if fd is None:
             fd = fds[path] = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
@@ -388,3 +392,13 @@ class Output:
         from hodata import schema
 
         return schema.decode(self.fields(key))
+
+
+def _close_all(fds: dict) -> None:
+    """Close an ``Output``'s shard descriptors (its finalizer)."""
+    for fd in fds.values():
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    fds.clear()

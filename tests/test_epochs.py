@@ -246,6 +246,13 @@ def test_samples_read_by_offset_are_the_tar_members_across_evictions_and_process
     got = q.get(timeout=120)
     p.join(60)
     assert got == [expected[k] for k in keys[:6]]
+    if before is not None:  # an Output dropped closes the one descriptor it still held
+        import gc
+
+        held = len(os.listdir("/proc/self/fd"))
+        del o
+        gc.collect()
+        assert len(os.listdir("/proc/self/fd")) == held - 1
 
 
 # --- the plan's stages one at a time (gaps a mutmut run over hodata/stream/plan.py showed) ----
