@@ -54,14 +54,11 @@ def crop_transform(sample: schema.Sample, cfg, rng: np.random.Generator | None):
     R = _rot_z(theta)
     K = a["intrinsics"].astype(np.float64)
     s = cfg.crop_size / side
-    if not theta:  # H is the identity: the same values without the products by it
-        c = centre
-        M = np.array([[s, 0.0, -s * (c[0] - side / 2)], [0.0, s, -s * (c[1] - side / 2)], [0.0, 0.0, 1.0]])
-        return M[:2], R, M @ K
-    H = K @ R @ np.linalg.inv(K)
-    c = H @ np.array([centre[0], centre[1], 1.0])
+    # without a rotation H is the identity: the same values without the products by it
+    H = K @ R @ np.linalg.inv(K) if theta else None
+    c = H @ np.array([centre[0], centre[1], 1.0]) if theta else centre
     M = np.array([[s, 0.0, -s * (c[0] - side / 2)], [0.0, s, -s * (c[1] - side / 2)], [0.0, 0.0, 1.0]])
-    return (M @ H)[:2], R, M @ K
+    return (M @ H)[:2] if theta else M[:2], R, M @ K
 
 
 _REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}

@@ -90,16 +90,17 @@ def total_loss(out: dict, batch: dict, cfg) -> tuple[torch.Tensor, dict]:
     w = cfg.loss_weights
     terms = hand_losses(out["hand"], batch)
     terms["object"] = object_loss(out["obj"], batch)
-    rec = final = sum(w.get(k, 1.0) * v for k, v in terms.items())
+    def weighted(parts: dict):
+        return sum(w.get(k, 1.0) * v for k, v in parts.items())
+
+    rec = final = weighted(terms)
     stats = {}
     iw = float(getattr(cfg, "iteration_loss_weight", 0.0))
-    if iw and (out.get("earlier_hands") or out.get("earlier_objs")):
+    hands, objs = out.get("earlier_hands") or [], out.get("earlier_objs") or []
+    if iw and (hands or objs):
         # each branch's earlier estimates weigh, on average, iteration_loss_weight x its final one
-        earlier = 0.0
-        for hand in out.get("earlier_hands") or []:
-            earlier = earlier + sum(w.get(k, 1.0) * v for k, v in hand_losses(hand, batch).items()) / len(out["earlier_hands"])
-        for obj in out.get("earlier_objs") or []:
-            earlier = earlier + w.get("object", 1.0) * object_loss(obj, batch) / len(out["earlier_objs"])
+        earlier = (sum(weighted(hand_losses(h, batch)) / len(hands) for h in hands)
+                   + sum(weighted({"object": object_loss(o, batch)}) / len(objs) for o in objs))
         rec = rec + iw * earlier
         stats["earlier_iterations"] = earlier.detach()
     if out["phi_hand"] is not None and w.get("asso", 0):
