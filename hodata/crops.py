@@ -249,13 +249,17 @@ def batch_targets(samples: list, pixels: list[dict], objects: list, cfg, point_r
         pts = objs.get(s.object_id)[2] if s.flags["has_obj_pose"] and objs is not None and s.object_id in objs else ()
         if len(pts):
             pick = rng.choice(len(pts), size=P, replace=len(pts) < P)
-            obj_pts[i] = pts[pick]
+            np.take(np.asarray(pts, np.float64), pick, axis=0, out=obj_pts[i])  # no temporary (half the time)
             has_obj[i] = True
-    if has_obj.all():  # the whole batch without the masked copies
-        obj_pts = geometry.transform_points(stacked("obj_pose"), obj_pts) @ RTm
-    elif has_obj.any():
-        posed = geometry.transform_points(stacked("obj_pose")[has_obj], obj_pts[has_obj])
-        obj_pts[has_obj] = posed @ RTm[has_obj]
+    if has_obj.any():
+        # posed then turned, in one product a sample: (X Rpᵀ + t) RTm = X (Rpᵀ RTm) + t RTm
+        pose = stacked("obj_pose")
+        M = np.ascontiguousarray(pose[:, :3, :3].transpose(0, 2, 1)) @ RTm
+        t = pose[:, None, :3, 3] @ RTm
+        if has_obj.all():  # the whole batch without the masked copies
+            obj_pts = obj_pts @ M + t
+        else:
+            obj_pts[has_obj] = obj_pts[has_obj] @ M[has_obj] + t[has_obj]
 
     mano_to_cam = stacked("mano_to_cam")
     turn = np.zeros((B, 4, 4))
