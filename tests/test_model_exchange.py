@@ -314,9 +314,9 @@ def _free_port() -> int:
 
 def test_more_iterations_change_the_output(mano_right, fixed_batch):
     """With messages added to the current features (r^{t+1} = r^t + γφ^t), P = 1, 2 and 3 give
-    different meshes (the first implementation's P = 2, 3, 4 gave identical step-1 losses). The
-    history itself still settles after two iterations (‖h^{t+1} − h^t‖∞ ~ 1e-5, then 5e-7):
-    issue 26 keeps that open."""
+    different meshes (the first implementation's P = 2, 3, 4 gave identical step-1 losses). At
+    initialisation the hand's history still settles after two rounds (‖h^{t+1} − h^t‖∞ ~ 1e-5,
+    then 5e-7); trained, it does not (test_a_trained_exchange_keeps_moving_past_two_rounds)."""
     outs = {}
     for P in (1, 2, 3):
         torch.manual_seed(0)
@@ -456,3 +456,49 @@ def test_a_checkpoint_without_per_iteration_statistics_loads_with_the_shared_one
     fresh = CollaborativeNet(mano_right, ModelConfig(object_classes=20))
     fresh.load_state_dict(old)  # strict: every key there
     assert torch.all(fresh.ome.iteration_norms[0][0].running_mean == 0.25)
+
+
+
+def _rounds(net, image, rounds: int = 5) -> tuple[list, list]:
+    """The documented update rule run for ``rounds`` rounds (train-mode BatchNorm, so rounds past
+    the trained P need no statistics of their own): the hand's vertices after each round, and per
+    round from the second the largest change of the hand's and the object's history,
+    ‖h^{t+1} − h^t‖∞."""
+    with torch.no_grad():
+        r_h, r_o = net.enc_hand(image), net.enc_obj(image)
+        hand, h_h, h_o, hands, changes = net.hme(r_h), None, None, [], []
+        for _ in range(rounds):
+            phi_h, new_h = net.gconv_hand(hand["verts"], h_h)
+            r_o = r_o + net.gate_hand * phi_h
+            phi_o, new_o = net.gconv_obj(net.ome(r_o)["verts"], h_o)
+            r_h = r_h + net.gate_obj * phi_o
+            hand = net.hme(r_h)
+            hands.append(hand["verts"])
+            if h_h is not None:
+                changes.append((float((new_h - h_h).abs().max()), float((new_o - h_o).abs().max())))
+            h_h, h_o = new_h, new_o
+    return hands, changes
+
+
+def test_a_trained_exchange_keeps_moving_past_two_rounds(mano_right, fixed_batch):
+    """The shipped model after 20 Adam steps on one batch, three seeds: each round up to P = 5
+    still changes both histories, by far more than at initialisation (where the hand's history
+    settles after two rounds, ‖Δh‖∞ ~ 1e-5: the first implementation's fixed point), and the
+    second round moves the hand (P = 2 is not P = 1)."""
+    for seed in (0, 1, 2):
+        torch.manual_seed(seed)
+        cfg = ModelConfig(object_classes=20)
+        net = CollaborativeNet(mano_right, cfg).train()
+        _, at_init = _rounds(net, fixed_batch["image"])
+        opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 3e-4)
+        for _ in range(20):
+            loss, _ = total_loss(net(fixed_batch["image"]), fixed_batch, cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        hands, trained = _rounds(net, fixed_batch["image"])
+        moved_mm = float((hands[1] - hands[0]).norm(dim=-1).mean()) * 1000
+        print(seed, at_init, trained, moved_mm)
+        for (hand, obj), (hand0, _) in zip(trained[1:], at_init[1:]):  # rounds 3, 4 and 5
+            assert hand > max(1e-3, 20 * hand0) and obj > 1e-3, (seed, trained, at_init)
+        assert moved_mm > 0.01, (seed, moved_mm)
