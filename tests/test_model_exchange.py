@@ -458,7 +458,6 @@ def test_a_checkpoint_without_per_iteration_statistics_loads_with_the_shared_one
     assert torch.all(fresh.ome.iteration_norms[0][0].running_mean == 0.25)
 
 
-
 def _rounds(net, image, rounds: int = 5) -> tuple[list, list]:
     """The documented update rule run for ``rounds`` rounds (train-mode BatchNorm, so rounds past
     the trained P need no statistics of their own): the hand's vertices after each round, and per
@@ -498,7 +497,6 @@ def test_a_trained_exchange_keeps_moving_past_two_rounds(mano_right, fixed_batch
             opt.step()
         hands, trained = _rounds(net, fixed_batch["image"])
         moved_mm = float((hands[1] - hands[0]).norm(dim=-1).mean()) * 1000
-        print(seed, at_init, trained, moved_mm)
         for (hand, obj), (hand0, _) in zip(trained[1:], at_init[1:]):  # rounds 3, 4 and 5
             assert hand > max(1e-3, 20 * hand0) and obj > 1e-3, (seed, trained, at_init)
         assert moved_mm > 0.01, (seed, moved_mm)
