@@ -90,6 +90,7 @@ def total_loss(out: dict, batch: dict, cfg) -> tuple[torch.Tensor, dict]:
     w = cfg.loss_weights
     terms = hand_losses(out["hand"], batch)
     terms["object"] = object_loss(out["obj"], batch)
+
     def weighted(parts: dict):
         return sum(w.get(k, 1.0) * v for k, v in parts.items())
 
