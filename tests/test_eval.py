@@ -239,6 +239,62 @@ def test_ho3d_scale_translation_alignment_uses_the_wrist_to_middle_mcp_bone_and_
     assert s["f_al_score_5"] == 1.0  # Procrustes takes the shift away
 
 
+def test_every_ho3d_challenge_score_equals_a_second_simple_implementation():
+    """All fourteen scores under their official names, on noisy, rotated, scaled predictions
+    whose meshes give F-score precision and recall apart (a cluster of predicted vertices piled
+    on a few ground-truth ones), against a plain second implementation: norms, the reflection-
+    allowing Umeyama fit, the wrist -> middle MCP scale and wrist translation, PCK by counting
+    errors <= t at 100 thresholds over 0-50 mm with the trapezoid area (the wrist, put on the
+    ground truth's by the scale/translation alignment, is exactly 0: a strict count differs), nearest neighbours by full distance
+    matrices, means in cm."""
+    rng = np.random.default_rng(11)
+    n, t = 2, np.linspace(0.0, 0.05, 100)
+    gx = [rng.normal(0, 0.04, (21, 3)) + [0, 0, 0.5] for _ in range(n)]
+    gv = [rng.normal(0, 0.03, (778, 3)) + [0, 0, 0.5] for _ in range(n)]
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    px = [1.2 * (g - g.mean(0)) @ q.T + g.mean(0) + [0.02, 0, 0] + rng.normal(0, 0.006, (21, 3)) for g in gx]
+    pv = []
+    for g in gv:
+        p = 0.9 * (g - g.mean(0)) @ q.T + g.mean(0) + rng.normal(0, 0.004, (778, 3))
+        p[:200] = g[:5].repeat(40, 0) + rng.normal(0, 0.001, (200, 3))  # 200 predictions on 5 GT vertices
+        pv.append(p)
+
+    def nn(a, b):  # each row of a: distance to its nearest row of b
+        return np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min(1)
+
+    def pck_auc(e):
+        pck = np.array([(e <= th).mean() for th in t])  # the official PCK counts errors <= t (F: < tau)
+        return float(np.sum((pck[1:] + pck[:-1]) / 2 * np.diff(t)) / 0.05)
+
+    def fs(g, p, tau):
+        P, R = (nn(g, p) < tau).mean(), (nn(p, g) < tau).mean()
+        return 2 * P * R / (P + R) if P + R else 0.0
+
+    def st(p, g):
+        return (p - p[0]) * (np.linalg.norm(g[4] - g[0]) / np.linalg.norm(p[4] - p[0])) + g[0]
+
+    err = {k: np.concatenate([np.linalg.norm(f(p, g) - g, axis=1) for p, g in zip(ps, gs)])
+           for k, f, ps, gs in (("xyz", lambda p, g: p, px, gx), ("xyz_pa", _umeyama_with_reflection, px, gx),
+                                ("xyz_st", st, px, gx), ("mesh", lambda p, g: p, pv, gv),
+                                ("mesh_pa", _umeyama_with_reflection, pv, gv))}
+    want = {}
+    for name, k in (("xyz", "xyz"), ("xyz_procrustes_al", "xyz_pa"), ("xyz_scale_trans_al", "xyz_st"),
+                    ("mesh", "mesh"), ("mesh_al", "mesh_pa")):
+        want[f"{name}_mean3d"], want[f"{name}_auc3d"] = 100 * err[k].mean(), pck_auc(err[k])
+    for tau, mm in ((0.005, 5), (0.015, 15)):
+        want[f"f_score_{mm}"] = np.mean([fs(g, p, tau) for p, g in zip(pv, gv)])
+        want[f"f_al_score_{mm}"] = np.mean([fs(g, _umeyama_with_reflection(p, g), tau) for p, g in zip(pv, gv)])
+    P = (nn(gv[0], pv[0]) < 0.015).mean()
+    R = (nn(pv[0], gv[0]) < 0.015).mean()
+    assert abs(P - R) > 0.05  # precision and recall apart: F is not either of them
+    got = evaluation.evaluate_ho3d([[p.tolist() for p in px], [p.tolist() for p in pv]],
+                                   [g.tolist() for g in gx], [g.tolist() for g in gv], expected_frames=None)
+    assert set(got) == set(want)
+    for k in want:
+        assert got[k] == pytest.approx(want[k], rel=1e-6, abs=1e-9), k
+    assert len({round(v, 6) for v in want.values()}) == len(want)  # no two scores coincide here
+
+
 def test_intersection_volume_closes_an_open_hand_surface_first():
     """A hand mesh with an opening (as MANO's wrist): a sphere of 40 mm without its faces above
     z = 20 mm, an object sphere (20 mm) penetrating it by 30 mm from the side. The volume counts
