@@ -18,6 +18,7 @@ time, measured). The training workers call the three separately, each over a who
 from __future__ import annotations
 
 import math
+import threading
 
 import cv2
 import numpy as np
@@ -62,6 +63,18 @@ def crop_transform(sample: schema.Sample, cfg, rng: np.random.Generator | None):
 
 
 _REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+# Each thread's warp output, reused crop after crop: every step after the warp copies out of it
+# (the plane split, the jitter, the mirror), and a fresh (S, S, 3) array a crop cost ~20 µs of
+# allocation and page faults (measured at S = 256).
+_warp_buffers = threading.local()
+
+
+def _warp_buffer(size: int, channels: int) -> np.ndarray:
+    buf = getattr(_warp_buffers, "buf", None)
+    if buf is None or buf.shape != (size, size, channels):
+        buf = _warp_buffers.buf = np.empty((size, size, channels), np.uint8)
+    return buf
 
 
 def _source_box(A: np.ndarray, out_size: int, width: int, height: int, margin: int = 3):
@@ -184,7 +197,8 @@ def render_crop(sample: schema.Sample, plan: dict, cfg, image_out: np.ndarray | 
                 "crop_jitter": np.asarray(NO_JITTER if jitter is None else jitter, np.float64), "crop_size": np.int64(S)}
     img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode,
                                  S if cfg.region_decode else None, (sample.width, sample.height))
-    crop = cv2.warpAffine(img, A_img, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    dst = _warp_buffer(S, img.shape[2]) if img.ndim == 3 and img.dtype == np.uint8 else None
+    crop = cv2.warpAffine(img, A_img, (S, S), dst=dst, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     # Every step below keeps the crop contiguous: a reversed numpy view (crop[:, ::-1] for the
     # mirror, [..., ::-1] for the channel order) makes the plane split a strided copy, measured
     # 470 µs against 39 µs for a contiguous mirror and split of a 256² crop: a third of a worker's
@@ -313,17 +327,28 @@ def jitter_factors(jitter, rng) -> tuple[float, float, float, float]:
 
 def color_jitter(rgb: np.ndarray, factors) -> np.ndarray:
     """uint8 RGB with the jitter ``factors`` applied: brightness, contrast about the image mean,
-    saturation about each pixel's grey, then the hue turned by ``shift`` half-degrees."""
+    saturation about each pixel's grey, then the hue turned by ``shift`` half-degrees.
+
+    The three colour steps are one affine map of each pixel, applied in one pass: with m the
+    image mean after brightness (bf times the mean of x) and g(x) a pixel's mean over its
+    channels, brightness then contrast give y = bf·cf·x + m(1 − cf), and saturation about g(y)
+    gives z = a·x + b·g(x) + m(1 − cf) with a = sf·bf·cf and b = bf·cf·(1 − sf): a 3 x 4 matrix
+    for cv2.transform, in float32, then clipped and truncated to uint8 as the step-by-step form
+    was. Measured at 256²: the same pixels as the step-by-step numpy form, 7-8x faster (it was
+    two thirds of a worker's time per augmented sample). The hue turns through one lookup table
+    on the H channel of OpenCV's HSV."""
     bf, cf, sf, shift = factors
-    x = rgb.astype(np.float32)
-    x *= bf
-    mean = x.mean()
-    x = (x - mean) * cf + mean
-    grey = x.mean(axis=2, keepdims=True)
-    x = (x - grey) * sf + grey
-    x = np.clip(x, 0, 255).astype(np.uint8)
+    m = bf * float(np.mean(cv2.mean(rgb)[:3]))
+    a, b = sf * bf * cf, bf * cf * (1.0 - sf)
+    M = np.full((3, 4), b / 3.0)
+    M[:, :3] += a * np.eye(3)
+    M[:, 3] = m * (1.0 - cf)
+    x = cv2.transform(rgb.astype(np.float32), M)
+    np.clip(x, 0, 255, out=x)
+    x = x.astype(np.uint8)
     if shift:
-        hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
-        hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + int(shift)) % 180).astype(np.uint8)
-        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+        lut = np.empty((1, 256, 3), np.uint8)
+        lut[0, :, 0] = (np.arange(256) + int(shift)) % 180  # OpenCV's 8-bit hue runs 0..179
+        lut[0, :, 1] = lut[0, :, 2] = np.arange(256)
+        x = cv2.cvtColor(cv2.LUT(cv2.cvtColor(x, cv2.COLOR_RGB2HSV), lut), cv2.COLOR_HSV2RGB)
     return x

@@ -47,6 +47,29 @@ def test_scale_sigma_and_scale_clip_set_the_augmentation_scale():
     assert wide.min() == pytest.approx(0.7 * 176) and wide.max() == pytest.approx(1.3 * 176)  # the default clip
 
 
+def test_color_jitter_is_brightness_contrast_saturation_then_hue_step_by_step():
+    """color_jitter (one affine map a pixel) against the documented steps done one by one in
+    float64: brightness, contrast about the image mean, saturation about each pixel's grey,
+    clip and truncate; then the hue, turned on OpenCV's 8-bit HSV by plain modular addition."""
+    from hodata.crops import color_jitter
+
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (64, 80, 3)).astype(np.uint8)
+    img[:8] = 255  # saturated pixels: the clip matters
+    for bf, cf, sf in ((1.0, 1.0, 1.0), (1.3, 0.7, 1.4), (0.6, 1.5, 0.4), (1.45, 1.45, 0.0)):
+        x = img.astype(np.float64) * bf
+        x = (x - x.mean()) * cf + x.mean()
+        grey = x.mean(axis=2, keepdims=True)
+        want = np.clip((x - grey) * sf + grey, 0, 255).astype(np.uint8)
+        got = color_jitter(img, (bf, cf, sf, 0.0))
+        d = np.abs(got.astype(int) - want.astype(int))
+        assert d.max() <= 1 and (d > 0).mean() < 1e-3, (bf, cf, sf, d.max(), (d > 0).mean())  # float32 vs 64
+        for shift in (-17.0, 25.0):
+            hsv = cv2.cvtColor(got, cv2.COLOR_RGB2HSV)
+            hsv[..., 0] = (hsv[..., 0].astype(int) + int(shift)) % 180
+            np.testing.assert_array_equal(color_jitter(img, (bf, cf, sf, shift)), cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB))
+
+
 def test_color_jitter_changes_the_colours_and_nothing_else():
     from hodata.crops import process
 

@@ -146,20 +146,30 @@ class TrainStream(torch.utils.data.IterableDataset):
             if not good:
                 return None, bad
             donors = sorted(good)
+            # Every open slot is planned (Python: geometry, random draws) before any is rendered
+            # (C: decode, warp): each phase then runs in a warm cache (crops.crop_plan).
+            planned = []
             for k in [k for k, f in enumerate(filled) if f is None]:
                 src = k if k in good else donors[k % len(donors)]
                 if src not in good:
                     continue
                 words = (cfg.seed, *group[k][0])
                 try:
-                    sample = good[src]
-                    p = crop_plan(sample, cfg, np.random.default_rng(words) if cfg.augment else None)
-                    p.update(render_crop(sample, p, cfg, None if slots is None else slots[k]))
+                    planned.append((k, src, words, crop_plan(good[src], cfg,
+                                                             np.random.default_rng(words) if cfg.augment else None)))
+                except Exception as e:  # noqa: BLE001 - a sample whose geometry cannot be planned
+                    bad[src] = e
+                    good.pop(src)
+            for k, src, words, p in planned:
+                if src not in good:  # its pixels failed for an earlier slot: this slot is filled next round
+                    continue
+                try:
+                    p.update(render_crop(good[src], p, cfg, None if slots is None else slots[k]))
                 except Exception as e:  # noqa: BLE001 - e.g. pixels that do not decode
                     bad[src] = e
                     good.pop(src)
                     continue
-                filled[k] = (sample, p, self.outputs[group[src][1]].objects(), np.random.default_rng([*words, 1]))
+                filled[k] = (good[src], p, self.outputs[group[src][1]].objects(), np.random.default_rng([*words, 1]))
         return filled, bad
 
     def _batches(self, groups, wid: int):
