@@ -295,6 +295,31 @@ def test_every_ho3d_challenge_score_equals_a_second_simple_implementation():
     assert len({round(v, 6) for v in want.values()}) == len(want)  # no two scores coincide here
 
 
+def test_ho3d_evaluation_refuses_inputs_it_cannot_score_saying_why():
+    """Not a [joints, meshes] pair; any of the three lists of another length; meshes with another
+    vertex count; a frame count that is not the release's — with the other release named when
+    the count is its own (v2 and v3 never mix)."""
+    from hodata.errors import UsageError
+    from hodata.protocols.ho3d_challenge import EVAL_FRAMES
+
+    j, v = np.zeros((21, 3)).tolist(), np.zeros((778, 3)).tolist()
+
+    def refused(pred, gx, gv, match, **kw):
+        with pytest.raises(UsageError, match=match):
+            evaluation.evaluate_ho3d(pred, gx, gv, **kw)
+
+    refused({"xyz": [j], "verts": [v]}, [j], [v], r"must be a list \[xyz_list, verts_list\]", expected_frames=None)
+    refused([[j]], [j], [v], "must be a list", expected_frames=None)
+    for pred, gx, gv in (([[j, j], [v]], [j], [v]), ([[j], [v, v]], [j], [v]), ([[j], [v]], [j], [v, v])):
+        refused(pred, gx, gv, "frame counts differ", expected_frames=None)
+    refused([[j], [v[:700]]], [j], [v], "778 vertices", expected_frames=None)
+    refused([[j], [v]], [j], [v], r"v2 evaluation has 11524 frames, got 1 \(use --frames to override\)")
+    n3 = EVAL_FRAMES["v3"]
+    with pytest.raises(UsageError, match=f"v2 evaluation has 11524 frames, got {n3}: these are v3 files — pass --version v3"):
+        evaluation.evaluate_ho3d([[j] * n3, [v] * n3], [j] * n3, [v] * n3)
+    assert evaluation.evaluate_ho3d([[j], [v]], [j], [v], expected_frames=1)["xyz_mean3d"] == 0.0
+
+
 def test_intersection_volume_closes_an_open_hand_surface_first():
     """A hand mesh with an opening (as MANO's wrist): a sphere of 40 mm without its faces above
     z = 20 mm, an object sphere (20 mm) penetrating it by 30 mm from the side. The volume counts
