@@ -52,12 +52,18 @@ class ModelConfig:
     aggregate: str = "features"
     spiral_length: int = 9           # vertices per spiral sequence (exchange: spiral)
     # Messages are LayerNorm-bounded (unit variance over the 512 channels) and scaled by a learned
-    # per-branch gate starting at exchange_gate_init. bounded_messages: false drops the LayerNorm
-    # only (every exchange kind, naive included): the message is the bare FC output, still times
-    # the gate — the first implementation's unbounded message with the gate kept (set
-    # exchange_gate_init: 1.0 as well for its exact form, r + φ).
+    # per-branch gate: the object's message to the hand starts at exchange_gate_init, the hand's
+    # to the object at hand_message_gate_init. bounded_messages: false drops the LayerNorm only
+    # (every exchange kind, naive included): the message is the bare FC output, still times the
+    # gate — the first implementation's unbounded message with the gate kept (set
+    # exchange_gate_init: 1.0 and hand_message_gate_init: null as well for its exact form, r + φ).
     bounded_messages: bool = True
     exchange_gate_init: float = 0.1
+    # The gate on the hand's message to the object branch starts here instead (null:
+    # exchange_gate_init, which then starts both). Measured (model/README.md): the hand's message
+    # at 0.1 from the start doubled the object's Chamfer in the fit of a fixed batch, the object's
+    # message to the hand did not slow anything; started at 0, the hand's gate learns from there.
+    hand_message_gate_init: float | None = 0.0
     # Per-vertex channels of the history before the FC to 512 (a factorised N·F -> 512 map:
     # 3.2 M weights a branch instead of 25.5 M); null = the full flattened N x F history.
     message_width: int | None = 8

@@ -160,7 +160,8 @@ class CollaborativeNet(nn.Module):
         self.exchange = cfg.exchange_kind()
         if self.exchange != "none":
             self.gconv_hand, self.gconv_obj = self._message_layers(cfg)
-            self.gate_hand = nn.Parameter(torch.tensor(float(cfg.exchange_gate_init)))
+            hand_gate = cfg.exchange_gate_init if cfg.hand_message_gate_init is None else cfg.hand_message_gate_init
+            self.gate_hand = nn.Parameter(torch.tensor(float(hand_gate)))  # scales φ_hand, into the object branch
             self.gate_obj = nn.Parameter(torch.tensor(float(cfg.exchange_gate_init)))
 
     def _message_layers(self, cfg: ModelConfig):

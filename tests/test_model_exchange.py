@@ -29,8 +29,10 @@ def fixed_batch(minus_val):
 
 
 def test_the_associative_loss_has_a_gradient_at_initialisation(mano_right, fixed_batch):
+    # Both gates open (the shipped hand gate starts at 0, and the hand's regressors at the mean
+    # hand: the messages then get no reconstruction gradient at the first step, nor L_asso a weight)
     torch.manual_seed(0)
-    cfg = ModelConfig(object_classes=20)
+    cfg = ModelConfig(object_classes=20, hand_message_gate_init=None)
     net = CollaborativeNet(mano_right, cfg).train()
     out = net(fixed_batch["image"])
     phis = [out["phi_hand"], out["phi_obj"]]
@@ -41,7 +43,7 @@ def test_the_associative_loss_has_a_gradient_at_initialisation(mano_right, fixed
     asso = cfg.loss_weights["asso"] * associative_loss(None, None, cfg.object_classes, P=P)
     g_asso = torch.autograd.grad(asso, phis)
     norm = lambda gs: float(sum((g ** 2).sum() for g in gs).sqrt())  # noqa: E731
-    assert norm(g_asso) >= 1e-3 * norm(g_rec), (norm(g_asso), norm(g_rec))
+    assert norm(g_rec) > 0 and norm(g_asso) >= 1e-3 * norm(g_rec), (norm(g_asso), norm(g_rec))
     assert float(P.detach().max(1).values.mean()) < 0.95  # not saturated
     # The literal form (raw dot products of 1024-d messages) saturates: that is what the temperature fixes.
     raw = association_matrix(phis[0].detach() * 10, phis[1].detach() * 10, None)
@@ -61,15 +63,23 @@ def test_associative_loss_with_temperature_by_hand():
 
 @pytest.mark.parametrize("exchange", ["gcn", "spiral", "naive"])
 def test_ablation_layers_run_and_learn(mano_right, fixed_batch, exchange):
+    # The shipped gates: the hand's starts at 0 and the hand's regressors at the mean hand, so at
+    # the first step only that gate learns; from the second every message layer does.
     torch.manual_seed(0)
     cfg = ModelConfig(object_classes=20, node_features=4, exchange=exchange)
     net = CollaborativeNet(mano_right, cfg)
-    out = net(fixed_batch["image"])
-    assert out["phi_hand"].shape == (4, 512) and out["obj"]["verts"].shape == (4, 642, 3)
-    loss, _ = total_loss(out, fixed_batch, cfg)
-    loss.backward()
-    assert net.gconv_hand.head.fc.weight.grad.abs().sum() > 0 if exchange != "naive" else \
-        net.gconv_hand.mlp[0].weight.grad.abs().sum() > 0
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 1e-3)
+    for step in range(2):
+        out = net(fixed_batch["image"])
+        assert out["phi_hand"].shape == (4, 512) and out["obj"]["verts"].shape == (4, 642, 3)
+        loss, _ = total_loss(out, fixed_batch, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(net.gate_hand) != 0.0
+    for layer in (net.gconv_hand, net.gconv_obj):
+        first = layer.head.fc if exchange != "naive" else layer.mlp[0]
+        assert first.weight.grad.abs().sum() > 0
 
 
 def test_spiral_sequences_are_local_rings():
@@ -320,7 +330,8 @@ def test_more_iterations_change_the_output(mano_right, fixed_batch):
     outs = {}
     for P in (1, 2, 3):
         torch.manual_seed(0)
-        n = CollaborativeNet(mano_right, ModelConfig(object_classes=20, iterations=P, exchange_gate_init=0.5)).eval()
+        cfg = ModelConfig(object_classes=20, iterations=P, exchange_gate_init=0.5, hand_message_gate_init=None)
+        n = CollaborativeNet(mano_right, cfg).eval()
         with torch.no_grad():
             outs[P] = n(fixed_batch["image"])["obj"]["verts"]
     d12, d23 = float((outs[1] - outs[2]).abs().max()), float((outs[2] - outs[3]).abs().max())
@@ -436,7 +447,8 @@ def test_after_recalibration_eval_mode_computes_what_train_mode_computes(mano_ri
     from hodata.model.train import recalibrate_batchnorm
 
     torch.manual_seed(0)
-    net = CollaborativeNet(mano_right, ModelConfig(object_classes=20, exchange_gate_init=0.5))
+    net = CollaborativeNet(mano_right, ModelConfig(object_classes=20, exchange_gate_init=0.5,
+                                                   hand_message_gate_init=None))
     with torch.no_grad():
         net.hme.pose.weight.normal_(0.0, 1e-3)  # a hand that depends on its features
         train_out = copy.deepcopy(net).train()(fixed_batch["image"])

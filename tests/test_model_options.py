@@ -34,7 +34,7 @@ def _grads(net, loss, params):
 
 @pytest.mark.parametrize("detach", [True, False])
 def test_detach_meshes_decides_whether_a_branch_loss_reaches_the_other_branch(mano_right, batch, detach):
-    net = _net(mano_right, detach_meshes=detach, exchange_gate_init=0.5).train()
+    net = _net(mano_right, detach_meshes=detach, exchange_gate_init=0.5, hand_message_gate_init=None).train()
     with torch.no_grad():  # the pose head starts at zero, where the hand does not depend on its feature yet
         net.hme.pose.weight.normal_(0.0, 1e-3)
     out = net(batch["image"])
@@ -57,12 +57,14 @@ def test_message_into_encoder_adds_every_message_to_the_encoder_feature(mano_rig
     outs = {}
     for into in ("current", "encoder"):
         for P in (1, 2):
-            net = _net(mano_right, message_into=into, iterations=P, exchange_gate_init=0.5).eval()
+            net = _net(mano_right, message_into=into, iterations=P, exchange_gate_init=0.5,
+                       hand_message_gate_init=None).eval()
             with torch.no_grad():
                 outs[into, P] = net(batch["image"])["obj"]["verts"]
     torch.testing.assert_close(outs["current", 1], outs["encoder", 1])
     assert float((outs["current", 2] - outs["encoder", 2]).abs().max()) > 1e-4
-    net = _net(mano_right, message_into="encoder", iterations=2, exchange_gate_init=0.5).eval()
+    net = _net(mano_right, message_into="encoder", iterations=2, exchange_gate_init=0.5,
+               hand_message_gate_init=None).eval()
     with torch.no_grad():
         x = batch["image"]
         r_h0, r_o0 = net.enc_hand(x), net.enc_obj(x)
@@ -119,9 +121,28 @@ def test_sizes_follow_feature_hidden_message_width_and_spiral_length(mano_right)
     assert full.gconv_hand.head.proj is None and full.gconv_hand.head.fc.in_features == 778 * 16
 
 
+def test_gate_inits_start_each_branch_gate_and_a_zero_gate_passes_no_message(mano_right, batch):
+    """exchange_gate_init starts the gate on the object's message (into the hand branch),
+    hand_message_gate_init the one on the hand's (into the object branch), null meaning the same
+    as exchange_gate_init. A gate at 0 leaves its receiving branch as it is without the message:
+    the object decoded from the object encoder's feature alone."""
+    shipped = _net(mano_right)
+    assert (float(shipped.gate_obj), float(shipped.gate_hand)) == pytest.approx((0.1, 0.0))
+    both = _net(mano_right, exchange_gate_init=0.3, hand_message_gate_init=None)
+    assert (float(both.gate_obj), float(both.gate_hand)) == pytest.approx((0.3, 0.3))
+    apart = _net(mano_right, exchange_gate_init=0.3, hand_message_gate_init=0.05)
+    assert (float(apart.gate_obj), float(apart.gate_hand)) == pytest.approx((0.3, 0.05))
+    net = shipped.eval()
+    with torch.no_grad():
+        out = net(batch["image"])
+        alone = net.ome(net.enc_obj(batch["image"]), iteration=1)["verts"]  # P = 2: the final object is iteration 1's
+    torch.testing.assert_close(out["obj"]["verts"], alone)
+    assert (out["phi_hand"] - 0).abs().max() > 0  # the message is made; the gate holds it back
+
+
 @pytest.mark.parametrize("bounded", [True, False])
 def test_bounded_messages_normalise_the_message_and_only_that(mano_right, batch, bounded):
-    net = _net(mano_right, bounded_messages=bounded, exchange_gate_init=0.25).eval()
+    net = _net(mano_right, bounded_messages=bounded, exchange_gate_init=0.25, hand_message_gate_init=None).eval()
     with torch.no_grad():
         out = net(batch["image"])
     phi = out["phi_hand"]
@@ -132,7 +153,10 @@ def test_bounded_messages_normalise_the_message_and_only_that(mano_right, batch,
 
 
 def test_asso_balance_and_share_set_the_gradient_share(mano_right, batch):
-    net = _net(mano_right).train()
+    # both gates open: at initialisation the hand's regressors start at zero, so with the hand's
+    # gate at 0 (the shipped start) the messages get no reconstruction gradient and L_asso's
+    # balanced weight is 0 for that first step
+    net = _net(mano_right, hand_message_gate_init=None).train()
     out = net(batch["image"])
     for share in (0.1, 0.4):
         cfg = ModelConfig(object_classes=20, asso_share=share)
@@ -159,7 +183,7 @@ def test_iteration_loss_weight_supervises_the_estimates_before_the_final_ones(ma
     """P = 2: the hands before each message (two) and the object of the first iteration are
     supervised with iteration_loss_weight x the mean of their terms, computed here by numpy from
     a pass done by hand; weight 0 leaves the final estimates' terms alone."""
-    net = _net(mano_right, iterations=2, exchange_gate_init=0.5).eval()
+    net = _net(mano_right, iterations=2, exchange_gate_init=0.5, hand_message_gate_init=None).eval()
     with torch.no_grad():
         net.hme.pose.weight.normal_(0.0, 1e-2)  # hands that differ from iteration to iteration
         out = net(batch["image"])

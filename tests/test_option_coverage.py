@@ -121,7 +121,10 @@ COVERAGE = {
     ("model", "aggregate"): ["test_model.py::test_graph_convolution_neighbourhood_and_history"],
     ("model", "spiral_length"): ["test_model_options.py::test_sizes_follow_feature_hidden_message_width_and_spiral_length"],
     ("model", "bounded_messages"): ["test_model_options.py::test_bounded_messages_normalise_the_message_and_only_that"],
-    ("model", "exchange_gate_init"): ["test_model_options.py::test_bounded_messages_normalise_the_message_and_only_that"],
+    ("model", "exchange_gate_init"): ["test_model_options.py::test_bounded_messages_normalise_the_message_and_only_that",
+                                      "test_model_options.py::test_gate_inits_start_each_branch_gate_and_a_zero_gate_passes_no_message"],
+    ("model", "hand_message_gate_init"): [
+        "test_model_options.py::test_gate_inits_start_each_branch_gate_and_a_zero_gate_passes_no_message"],
     ("model", "message_width"): ["test_model_options.py::test_sizes_follow_feature_hidden_message_width_and_spiral_length"],
     ("model", "message_into"): ["test_model_options.py::test_message_into_encoder_adds_every_message_to_the_encoder_feature"],
     ("model", "detach_meshes"): ["test_model_options.py::test_detach_meshes_decides_whether_a_branch_loss_reaches_the_other_branch"],
