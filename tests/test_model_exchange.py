@@ -69,7 +69,7 @@ def test_ablation_layers_run_and_learn(mano_right, fixed_batch, exchange):
     cfg = ModelConfig(object_classes=20, node_features=4, exchange=exchange)
     net = CollaborativeNet(mano_right, cfg)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 1e-3)
-    for step in range(2):
+    for _ in range(2):
         out = net(fixed_batch["image"])
         assert out["phi_hand"].shape == (4, 512) and out["obj"]["verts"].shape == (4, 642, 3)
         loss, _ = total_loss(out, fixed_batch, cfg)
