@@ -12,8 +12,9 @@ F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
 (b) hodata's streaming loader over the shards (train mode, augmentation off so the work per
     sample is the same crop + resize), with its region decoding of the JPEG and, as a second
     row, with whole-image decoding (region_decode=False), and as a third, with the replacement
-    sampling that was the default before exact epochs (the "before" of the epoch plan);
-    each with the mean anonymous memory of its workers;
+    sampling that was the default before exact epochs (the "before" of the epoch plan), and as a
+    fourth with every batch's block handed to the main process whole, as a file descriptor (the
+    "before" of BlockPool.by_reference); each with the mean anonymous memory of its workers;
 (c) the decode limit: decoding the same JPEG bytes in full in a tight loop, one process, with
     OpenCV (the decoder of the webdataset peer) and with simplejpeg (hodata's full-size
     decoder: the same pixels, faster);
@@ -99,7 +100,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="warm runs of each pipeline, interleaved; medians")
     a = ap.parse_args()
     from hodata.sources.dexycb import DexYCB
-    from hodata.stream import LoaderConfig, make_loader
+    from hodata.stream import BlockPool, LoaderConfig, make_loader
     from hodata.output import MANIFEST, Output
     from hodata.conversion import ConvertOptions, convert
 
@@ -141,13 +142,19 @@ def main() -> int:
                                                  shuffle=True, num_workers=W, drop_last=True,
                                                  generator=torch.Generator().manual_seed(0)), B)
 
-    def run_b(cold, W, region=True, sampling="epoch"):
+    def run_b(cold, W, region=True, sampling="epoch", whole_blocks=False):
         if cold:
             evict(shard_files)
         cfg = LoaderConfig(dirs=outs, batch_size=B, num_workers=W, augment=False, epoch_batches=n_batches,
                            shuffle_buffer=500, crop_size=a.crop, region_decode=region, sampling=sampling)
         loader = make_loader(cfg)
-        rates = timed(loader, B)
+        by_reference = BlockPool.by_reference
+        if whole_blocks:  # the transport before by_reference: every batch's block handed over whole
+            BlockPool.by_reference = lambda self, batch, lease: batch
+        try:
+            rates = timed(loader, B)  # the workers start (fork) here, with the transport as set
+        finally:
+            BlockPool.by_reference = by_reference
         return (*rates, _worker_memory_mb(loader))
 
     def run_d(cold, W):
@@ -232,7 +239,7 @@ def main() -> int:
         for cold in (False, True):
             label = f"{'cold' if cold else 'warm'}, {workers} worker{'s' if workers > 1 else ''}"
             reps = 1 if cold else a.repeats
-            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "b_repl", "d", "e")}
+            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "b_repl", "b_sent", "d", "e")}
             for r in range(reps):  # interleaved, so the machine's drift hits every pipeline alike
                 m["c"].append(run_c())
                 m["cs"].append(run_c_simplejpeg())
@@ -243,6 +250,7 @@ def main() -> int:
                 m["b"].append(run_b(cold, workers))
                 m["b_whole"].append(run_b(cold, workers, region=False))
                 m["b_repl"].append(run_b(cold, workers, sampling="replacement"))
+                m["b_sent"].append(run_b(cold, workers, whole_blocks=True))
                 m["d"].append(run_d(cold, workers))
                 if litdata is not None:
                     m["e"].append(run_e(cold, workers))
@@ -250,7 +258,7 @@ def main() -> int:
             cr = median(m["cr"]) if m["cr"] else None
             run = {"workers": workers, "cold": cold, "decode_limit": c, "decode_limit_simplejpeg": cs,
                    "region_decode_rate": cr}
-            for k in ("a", "b", "b_whole", "b_repl", "d", "e"):
+            for k in ("a", "b", "b_whole", "b_repl", "b_sent", "d", "e"):
                 if m[k]:
                     run[k + "_total"] = median(x[0] for x in m[k])
                     run[k + "_steady"] = median(x[1] for x in m[k])
@@ -275,6 +283,10 @@ def main() -> int:
             run["epoch_over_replacement"] = fb / fr
             print(f"[{label}]   (b) hodata, replacement sampling (before) {fr:4.0f} ({run['b_repl_total']:.0f}), "
                   f"worker memory {run['b_repl_worker_mb']:.0f} MB anonymous")
+            fs = run["b_sent_steady"]
+            run["by_reference_gain"] = fb / fs
+            print(f"[{label}]   (b) hodata, every batch's block sent whole (before) {fs:4.0f} ({run['b_sent_total']:.0f})"
+                  f"   by reference / whole {fb / fs:.2f}")
             print(f"[{label}]   (b) hodata, epoch sampling: worker memory {run['b_worker_mb']:.0f} MB anonymous; "
                   f"epoch / replacement {fb / fr:.2f}")
             print(f"[{label}]   (b) hodata stream loader     {fb:6.0f} ({run['b_total']:.0f})   b/a {fb / fa:.2f}   "

@@ -227,7 +227,9 @@ def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, 
     if _jpegregion is None or not is_jpeg(data):
         return None
     try:
-        check_pixel_budget(*image_size(data))
+        # the declared size: the decoder below refuses a JPEG whose header says another, so the
+        # header need not be parsed here as well
+        check_pixel_budget(*size)
     except SampleError:
         return None  # decode() then refuses it with the reason
     try:

@@ -694,3 +694,80 @@ def test_block_pool_leases_by_hand():
     restarted.lent, restarted.returned = pool.lent, pool.returned
     _, l8 = restarted.take(100, 0)
     assert l8[2] == 8
+
+
+def test_worker_batches_sent_by_reference_equal_in_process_batches(outs, monkeypatch):
+    """Training batches made in 2 workers equal the in-process batches tensor for tensor (the
+    same places: epoch sampling does not depend on the worker count), although after a block's
+    first batch the workers send its tensors as places in it (``BlockPool.by_reference``): the
+    file descriptors handed over (counted in the workers) number the blocks made, not the
+    batches."""
+    import multiprocessing
+    import multiprocessing.resource_sharer as resource_sharer
+
+    from hodata.stream import config as stream_config
+
+    sent = multiprocessing.Value("i", 0)
+    dup = resource_sharer.DupFd.__init__
+
+    def counted(self, fd):
+        with sent.get_lock():
+            sent.value += 1
+        dup(self, fd)
+
+    monkeypatch.setattr(resource_sharer.DupFd, "__init__", counted)
+
+    def batches(workers):
+        cfg = LoaderConfig(dirs=[outs / "s0-val"], batch_size=4, num_workers=workers, epoch_batches=24, seed=3,
+                           crop_size=32, object_points=10)
+        return [{k: (v.clone() if torch.is_tensor(v) else v) for k, v in b.items()} for b in make_loader(cfg)]
+
+    here, there = batches(0), batches(2)
+    assert len(here) == len(there) == 24
+    for a, b in zip(here, there):
+        assert a.keys() == b.keys()
+        for k in a:
+            if torch.is_tensor(a[k]):
+                assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+                assert torch.equal(a[k], b[k]), k
+            else:
+                assert a[k] == b[k], k
+    # each worker: at most its pool's blocks, plus one for its first batch (the room for the small
+    # arrays is known only after it); sent whole, it would be one descriptor a batch
+    assert 2 <= sent.value <= 2 * (stream_config.BATCH_BLOCKS_PER_WORKER + 1) < 24, sent.value
+
+
+def test_block_pool_sends_a_held_block_by_reference(monkeypatch):
+    """By hand, in one process playing both sides: a block goes whole until the main process has
+    had it; after that its tensors go as places and come back equal, on the block itself; a
+    reference to a block the main process does not hold is refused."""
+    from hodata.stream import BlockPool, blocks
+
+    monkeypatch.setattr(torch.utils.data, "get_worker_info", lambda: object())  # "in a worker"
+    pool = BlockPool(0, 2)
+    block, lease = pool.take(256, 0)
+    image = blocks._place(block, 0, {"image": ((2, 3), np.uint8)})["image"]
+    image.copy_(torch.arange(6, dtype=torch.uint8).reshape(2, 3))
+    batch = blocks.batch_of({"K": np.full((2, 2), 7.0, np.float32), "lease": lease, "key": ["a", "b"]}, image)
+    first = pool.by_reference(batch, lease)
+    assert all(not isinstance(v, blocks.InBlock) for v in first.values())
+    assert first["block"].tolist() == [0, 0, 1]
+    got = pool.lend_image(first)
+    assert int(pool.mapped[0, 0]) == 1 and "block" not in got and "lease" not in got
+    del first, got
+    import gc
+
+    gc.collect()  # the image let go: the lease comes back, the slot is free again
+    block2, lease2 = pool.take(256, 0)
+    assert block2 is block and lease2.tolist() == [0, 0, 2]
+    image.copy_(torch.arange(10, 16, dtype=torch.uint8).reshape(2, 3))
+    again = blocks.batch_of({"K": np.full((2, 2), 9.0, np.float32), "lease": lease2, "key": ["c", "d"]}, image)
+    second = pool.by_reference(again, lease2)
+    assert {k for k, v in second.items() if isinstance(v, blocks.InBlock)} == {"image", "K", "lease"}
+    assert second["key"] == ["c", "d"]
+    stray = dict(second, block=np.array([0, 1, 5], np.int64))
+    back = pool.lend_image(second)
+    assert back["image"].tolist() == [[10, 11, 12], [13, 14, 15]] and back["K"].tolist() == [[9.0, 9.0], [9.0, 9.0]]
+    assert back["image"].untyped_storage().data_ptr() == block.data_ptr()
+    with pytest.raises(RuntimeError, match="does not hold"):
+        pool.lend_image(stray)

@@ -3,6 +3,7 @@ replacement sampling), and how a batch is made from them."""
 
 from __future__ import annotations
 
+import hashlib
 import random
 
 import numpy as np
@@ -17,6 +18,18 @@ from hodata.stream.blocks import BlockPool, _array_specs, _end, batch_of, image_
 from hodata.stream.config import (BATCH_BLOCKS_PER_WORKER, MAX_CONSECUTIVE_BAD_SAMPLES,
                                   MAX_CONSECUTIVE_EMPTY_SHARDS, LoaderConfig)
 from hodata.stream.reading import RowReader, count_bad, tar_samples
+
+
+def reseeded(gen: np.random.Generator, words) -> np.random.Generator:
+    """``gen`` (a PCG64 generator) turned to the stream of ``words`` (integers): its 128-bit
+    state and odd increment are a BLAKE2b hash of them, as numpy's SeedSequence derives a state
+    and an increment from a seed. A batch slot keeps one generator and turns it to each of its
+    samples, at a third of the cost of a fresh ``np.random.default_rng(words)`` (measured)."""
+    h = hashlib.blake2b(repr(tuple(int(w) for w in words)).encode(), digest_size=32).digest()
+    gen.bit_generator.state = {"bit_generator": "PCG64", "has_uint32": 0, "uinteger": 0,
+                               "state": {"state": int.from_bytes(h[:16], "little"),
+                                         "inc": int.from_bytes(h[16:], "little") | 1}}
+    return gen
 
 
 def worker() -> tuple[int, int]:
@@ -59,6 +72,7 @@ class TrainStream(torch.utils.data.IterableDataset):
         self.outputs, self.cfg, self.rank, self.world = outputs, cfg, rank, world
         self.bad = [0]
         self.pool = BlockPool(cfg.num_workers, BATCH_BLOCKS_PER_WORKER)
+        self._slot_rngs: list[np.random.Generator] = []  # one a batch slot (see _fill)
         if cfg.sampling == "epoch":
             self.plan = EpochPlan(outputs, cfg)
             self.start = start or (0, 0)  # (pass, place) of the rank's first batch
@@ -130,8 +144,14 @@ class TrainStream(torch.utils.data.IterableDataset):
         None). A sample that fails takes no slot: its slot gets another sample of the group,
         with the slot's own random draws, so every batch is whole and its places stay where the
         plan put them. Returns (per slot (sample, plan, objects, point rng) or None when no
-        sample of the group is usable, {item: error})."""
+        sample of the group is usable, {item: error}).
+
+        A slot's random draws — the crop's, then the object points' (``batch_targets``) — come
+        from one generator turned to (seed, the slot's place) each time the slot is planned: a
+        function of the place alone, whatever the worker, batch or donor."""
         cfg = self.cfg
+        while len(self._slot_rngs) < len(group):
+            self._slot_rngs.append(np.random.Generator(np.random.PCG64(0)))
         good, bad = {}, {}
         for k, (_, _, _, fields) in enumerate(group):
             if isinstance(fields, Exception):
@@ -153,14 +173,13 @@ class TrainStream(torch.utils.data.IterableDataset):
                 src = k if k in good else donors[k % len(donors)]
                 if src not in good:
                     continue
-                words = (cfg.seed, *group[k][0])
+                gen = reseeded(self._slot_rngs[k], (cfg.seed, *group[k][0]))
                 try:
-                    planned.append((k, src, words, crop_plan(good[src], cfg,
-                                                             np.random.default_rng(words) if cfg.augment else None)))
+                    planned.append((k, src, crop_plan(good[src], cfg, gen if cfg.augment else None)))
                 except Exception as e:  # noqa: BLE001 - a sample whose geometry cannot be planned
                     bad[src] = e
                     good.pop(src)
-            for k, src, words, p in planned:
+            for k, src, p in planned:
                 if src not in good:  # its pixels failed for an earlier slot: this slot is filled next round
                     continue
                 try:
@@ -169,7 +188,7 @@ class TrainStream(torch.utils.data.IterableDataset):
                     bad[src] = e
                     good.pop(src)
                     continue
-                filled[k] = (good[src], p, self.outputs[group[src][1]].objects(), np.random.default_rng([*words, 1]))
+                filled[k] = (good[src], p, self.outputs[group[src][1]].objects(), self._slot_rngs[k])
         return filled, bad
 
     def _batches(self, groups, wid: int):
@@ -214,7 +233,7 @@ class TrainStream(torch.utils.data.IterableDataset):
             out = batch_of(values, image)
             if image is not None:
                 spare = _end(_array_specs(values), image.nbytes) - image.nbytes
-            yield out
+            yield out if lease is None else self.pool.by_reference(out, lease)
 
     def __iter__(self):
         wid, nw = worker()
