@@ -20,6 +20,7 @@ version of this schema is ``data_cards/schema.md``.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,7 +71,11 @@ def nan_array(name: str) -> np.ndarray:
 
 
 def _finite(a: np.ndarray) -> bool:
-    return bool(np.isfinite(a).all())
+    # A finite sum has no NaN or infinity among its terms, and one pass of a sum costs about
+    # half of isfinite's mask and its all(); summed in float64, float32 values cannot overflow.
+    # A sum that is not finite is checked element by element. (Infinities of both signs make
+    # numpy warn of an invalid value on the way: hostile arrays only.)
+    return math.isfinite(np.add.reduce(a, axis=None, dtype=np.float64)) or bool(np.isfinite(a).all())
 
 
 def flags_of(arrays: dict[str, np.ndarray]) -> dict[str, bool]:

@@ -101,3 +101,23 @@ def test_hand_bbox_from_joints():
     j2 = np.array([[10.0 + i, 20.0 - i] for i in range(21)])
     s = schema_sample(joints2d=j2, intrinsics=np.eye(3))
     assert np.allclose(s.arrays["hand_bbox"], [10, 0, 30, 20])
+
+
+@pytest.mark.parametrize("values", [[1.0, 2.0], [np.nan, 1.0], [np.inf, 1.0], [-np.inf, 0.0], [3e38, 3e38],
+                                    [-3e38, -3e38, 1.0], [np.inf, -np.inf], [], [0.0, np.nan, np.inf]])
+def test_flags_are_isfinite_of_each_array(values):
+    """A sample's flags (computed from its arrays by a sum's short cut) equal numpy's isfinite
+    over each array, also where finite float32 values would overflow a float32 sum and where
+    infinities of both signs cancel to NaN."""
+    from hodata.schema import ARRAY_DTYPE, ARRAY_SHAPES, flags_of, nan_array
+
+    arrays = {k: np.zeros(shape, ARRAY_DTYPE) for k, shape in ARRAY_SHAPES.items()}
+    for name in ("joints3d", "hand_verts", "mano_pose", "obj_pose", "joints2d"):
+        a = np.zeros(ARRAY_SHAPES[name], ARRAY_DTYPE).ravel()
+        a[:len(values)] = values
+        arrays[name] = a.reshape(ARRAY_SHAPES[name])
+    arrays["joints2d"] = nan_array("joints2d")
+    flags = flags_of(arrays)
+    expect = bool(np.isfinite(np.asarray(values, np.float32)).all())
+    assert flags["has_hand3d"] is flags["has_root3d"] is flags["has_hand_verts"] is flags["has_mano"] is expect
+    assert flags["has_obj_pose"] is expect and flags["has_hand2d"] is False
