@@ -744,30 +744,70 @@ def test_block_pool_sends_a_held_block_by_reference(monkeypatch):
     from hodata.stream import BlockPool, blocks
 
     monkeypatch.setattr(torch.utils.data, "get_worker_info", lambda: object())  # "in a worker"
-    pool = BlockPool(0, 2)
-    block, lease = pool.take(256, 0)
+    pool = BlockPool(2, 2)
+    block, lease = pool.take(256, 1)  # worker 1's slot 0
     image = blocks._place(block, 0, {"image": ((2, 3), np.uint8)})["image"]
     image.copy_(torch.arange(6, dtype=torch.uint8).reshape(2, 3))
     batch = blocks.batch_of({"K": np.full((2, 2), 7.0, np.float32), "lease": lease, "key": ["a", "b"]}, image)
     first = pool.by_reference(batch, lease)
     assert all(not isinstance(v, blocks.InBlock) for v in first.values())
-    assert first["block"].tolist() == [0, 0, 1]
+    assert first["block"].tolist() == [1, 0, 1]
     got = pool.lend_image(first)
-    assert int(pool.mapped[0, 0]) == 1 and "block" not in got and "lease" not in got
-    del first, got
+    assert pool.mapped.tolist() == [[0, 0], [1, 0]] and set(got) == {"image", "K", "key"}
     import gc
 
+    gc.collect()
+    assert pool.returned.tolist() == [[0, 0], [0, 0]]  # the image is still held: its slot stays lent
+    del first, got
     gc.collect()  # the image let go: the lease comes back, the slot is free again
-    block2, lease2 = pool.take(256, 0)
-    assert block2 is block and lease2.tolist() == [0, 0, 2]
+    assert pool.returned.tolist() == [[0, 0], [1, 0]]
+    block2, lease2 = pool.take(256, 1)
+    assert block2 is block and lease2.tolist() == [1, 0, 2]
     image.copy_(torch.arange(10, 16, dtype=torch.uint8).reshape(2, 3))
     again = blocks.batch_of({"K": np.full((2, 2), 9.0, np.float32), "lease": lease2, "key": ["c", "d"]}, image)
     second = pool.by_reference(again, lease2)
     assert {k for k, v in second.items() if isinstance(v, blocks.InBlock)} == {"image", "K", "lease"}
     assert second["key"] == ["c", "d"]
-    stray = dict(second, block=np.array([0, 1, 5], np.int64))
+    stray = dict(second, block=np.array([1, 1, 5], np.int64))
     back = pool.lend_image(second)
     assert back["image"].tolist() == [[10, 11, 12], [13, 14, 15]] and back["K"].tolist() == [[9.0, 9.0], [9.0, 9.0]]
     assert back["image"].untyped_storage().data_ptr() == block.data_ptr()
     with pytest.raises(RuntimeError, match="does not hold"):
         pool.lend_image(stray)
+
+    class Pinned(torch.Tensor):
+        def is_pinned(self, *args, **kwargs):
+            return True
+
+    # a batch pinned on its way (pin_memory=True) is a copy: its lease comes back at once, and the
+    # copy is not remembered as the block
+    _, lease3 = pool.take(256, 1)
+    assert lease3.tolist() == [1, 1, 3]
+    pinned = {"image": torch.zeros(2, 3, dtype=torch.uint8).as_subclass(Pinned), "lease": lease3,
+              "block": np.array([1, 1, 3], np.int64)}
+    out = pool.lend_image(pinned)
+    assert set(out) == {"image"} and pool.returned[1, 1] == 3 and pool.mapped[1, 1] == 0
+
+
+def test_batch_arrays_go_after_the_image_where_the_block_has_room():
+    """``batch_of`` lays the batch's arrays after the image, each on a 64-byte line (offsets worked
+    by hand: a 6-byte image, then a 16-byte float32 array at byte 64, then three int64 at byte
+    128), in the image's block when it has room and in a block of their own when it has not."""
+    from hodata.stream import blocks
+
+    values = {"K": np.full((2, 2), 7.0, np.float32), "lease": np.array([1, 2, 3], np.int64), "key": ["a", "b"]}
+    roomy = blocks._place(torch.UntypedStorage(152), 0, {"image": ((2, 3), np.uint8)})["image"]
+    out = blocks.batch_of(values, roomy)
+    assert out["image"] is roomy and out["key"] == ["a", "b"]
+    for k, byte in (("K", 64), ("lease", 128)):
+        assert out[k].untyped_storage().data_ptr() == roomy.untyped_storage().data_ptr(), k
+        assert out[k].storage_offset() * out[k].element_size() == byte, k
+        assert out[k].numpy().dtype == values[k].dtype, k
+        np.testing.assert_array_equal(out[k].numpy(), values[k])
+    tight = blocks._place(torch.UntypedStorage(151), 0, {"image": ((2, 3), np.uint8)})["image"]
+    out = blocks.batch_of(values, tight)
+    for k, byte in (("K", 0), ("lease", 64)):  # their own block: from its start
+        assert out[k].untyped_storage().data_ptr() != tight.untyped_storage().data_ptr(), k
+        assert out[k].storage_offset() * out[k].element_size() == byte, k
+        assert out[k].numpy().dtype == values[k].dtype, k
+        np.testing.assert_array_equal(out[k].numpy(), values[k])
