@@ -11,8 +11,10 @@ Reported per held-out set, eval mode: hand error (root-relative MPJPE, mm) and o
 (mm²) of (a) the recipe's model, (b) the same model without exchange (``exchange: none``), (c)
 the mean predictor: the training set's mean root-relative joints and the training object point
 set with the smallest mean Chamfer to all others (the best constant shape of the training set),
-scored through the same evaluation code. With ``--finetune``, also DexYCB⁻ fine-tuning from the
-ObMan checkpoint against training from scratch for the same steps.
+scored through the same evaluation code. For (a), also each message switched off at test time
+(its gate set to 0, the rest as trained): what the trained network takes from it. With
+``--finetune``, also DexYCB⁻ fine-tuning from the ObMan checkpoint against training from scratch
+for the same steps.
 
     python benchmarks/bench_learn.py [--steps N] [--seeds 0 1 2] [--train-samples 1200] [--finetune]
 
@@ -148,6 +150,16 @@ def main(argv=None) -> int:
             net = load(cfg, ck)
             for split in ("seen", "unseen", "train"):
                 results.setdefault(name, {}).setdefault(split, []).append(score(net, cfg, data[split]))
+            if name == "model" and hasattr(net, "gate_hand"):
+                # what each message does in the trained network: its gate set to 0 at test time
+                for off, gate in (("hand_to_object_off", net.gate_hand), ("object_to_hand_off", net.gate_obj)):
+                    kept = float(gate)
+                    with torch.no_grad():
+                        gate.fill_(0.0)
+                    for split in ("seen", "unseen"):
+                        results.setdefault(f"model_{off}", {}).setdefault(split, []).append(score(net, cfg, data[split]))
+                    with torch.no_grad():
+                        gate.fill_(kept)
             if name == "model" and seed == a.seeds[0]:
                 mp = mean_predictor(cfg, net, data["train"])
                 results["mean_predictor"] = {s: score(mp, cfg, data[s]) for s in ("seen", "unseen", "train")}
