@@ -14,7 +14,9 @@ F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
     row, with whole-image decoding (region_decode=False), and as a third, with the replacement
     sampling that was the default before exact epochs (the "before" of the epoch plan), and as a
     fourth with every batch's block handed to the main process whole, as a file descriptor (the
-    "before" of BlockPool.by_reference); each with the mean anonymous memory of its workers;
+    "before" of BlockPool.by_reference), and as a fifth with the training default's augmentation
+    (crop jitter, scale, rotation, colour jitter: more work a sample than the peers do); each with
+    the mean anonymous memory of its workers;
 (c) the decode limit: decoding the same JPEG bytes in full in a tight loop, one process, with
     OpenCV (the decoder of the webdataset peer) and with simplejpeg (hodata's full-size
     decoder: the same pixels, faster);
@@ -142,10 +144,10 @@ def main() -> int:
                                                  shuffle=True, num_workers=W, drop_last=True,
                                                  generator=torch.Generator().manual_seed(0)), B)
 
-    def run_b(cold, W, region=True, sampling="epoch", whole_blocks=False):
+    def run_b(cold, W, region=True, sampling="epoch", whole_blocks=False, augment=False):
         if cold:
             evict(shard_files)
-        cfg = LoaderConfig(dirs=outs, batch_size=B, num_workers=W, augment=False, epoch_batches=n_batches,
+        cfg = LoaderConfig(dirs=outs, batch_size=B, num_workers=W, augment=augment, epoch_batches=n_batches,
                            shuffle_buffer=500, crop_size=a.crop, region_decode=region, sampling=sampling)
         loader = make_loader(cfg)
         by_reference = BlockPool.by_reference
@@ -239,7 +241,7 @@ def main() -> int:
         for cold in (False, True):
             label = f"{'cold' if cold else 'warm'}, {workers} worker{'s' if workers > 1 else ''}"
             reps = 1 if cold else a.repeats
-            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "b_repl", "b_sent", "d", "e")}
+            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "b_repl", "b_sent", "b_aug", "d", "e")}
             for r in range(reps):  # interleaved, so the machine's drift hits every pipeline alike
                 m["c"].append(run_c())
                 m["cs"].append(run_c_simplejpeg())
@@ -251,6 +253,7 @@ def main() -> int:
                 m["b_whole"].append(run_b(cold, workers, region=False))
                 m["b_repl"].append(run_b(cold, workers, sampling="replacement"))
                 m["b_sent"].append(run_b(cold, workers, whole_blocks=True))
+                m["b_aug"].append(run_b(cold, workers, augment=True))
                 m["d"].append(run_d(cold, workers))
                 if litdata is not None:
                     m["e"].append(run_e(cold, workers))
@@ -258,7 +261,7 @@ def main() -> int:
             cr = median(m["cr"]) if m["cr"] else None
             run = {"workers": workers, "cold": cold, "decode_limit": c, "decode_limit_simplejpeg": cs,
                    "region_decode_rate": cr}
-            for k in ("a", "b", "b_whole", "b_repl", "b_sent", "d", "e"):
+            for k in ("a", "b", "b_whole", "b_repl", "b_sent", "b_aug", "d", "e"):
                 if m[k]:
                     run[k + "_total"] = median(x[0] for x in m[k])
                     run[k + "_steady"] = median(x[1] for x in m[k])
@@ -287,6 +290,9 @@ def main() -> int:
             run["by_reference_gain"] = fb / fs
             print(f"[{label}]   (b) hodata, every batch's block sent whole (before) {fs:4.0f} ({run['b_sent_total']:.0f})"
                   f"   by reference / whole {fb / fs:.2f}")
+            f_aug = run["b_aug_steady"]
+            print(f"[{label}]   (b) hodata, the training default (augmentation on) {f_aug:4.0f} ({run['b_aug_total']:.0f})"
+                  f"   {f_aug / fb:.2f}x augmentation off")
             print(f"[{label}]   (b) hodata, epoch sampling: worker memory {run['b_worker_mb']:.0f} MB anonymous; "
                   f"epoch / replacement {fb / fr:.2f}")
             print(f"[{label}]   (b) hodata stream loader     {fb:6.0f} ({run['b_total']:.0f})   b/a {fb / fa:.2f}   "
