@@ -139,14 +139,16 @@ class BlockPool:
         multiprocessing hands each descriptor over on a connection of its own, with an
         authentication handshake at both ends. Measured at 256 px, batch 32, 6 interleaved runs
         with 1 and 2 workers: a third less CPU a sample in the main process (the one that drives
-        the GPU), 2-4 % more samples/s. ``block`` (worker, slot, the block's identity) goes along
-        either way."""
+        the GPU), 2-4 % more samples/s. From a worker, ``block`` (worker, slot, the block's
+        identity) goes along either way; in-process the batch is returned as it is."""
+        if torch.utils.data.get_worker_info() is None:
+            return batch  # in-process: nothing crosses a process boundary
         row, slot = int(lease[0]), int(lease[1])
         made = self._made[slot]
         out = dict(batch)
         out["block"] = np.array([row, slot, made], np.int64)
-        if torch.utils.data.get_worker_info() is None or int(self.mapped[row, slot]) != made:
-            return out  # in-process (nothing to send), or the main process does not hold it yet
+        if int(self.mapped[row, slot]) != made:
+            return out  # the main process does not hold this block yet: it goes whole
         at = self._blocks[slot].data_ptr()
         for k, v in batch.items():
             if torch.is_tensor(v) and v.is_contiguous() and v.untyped_storage().data_ptr() == at:
