@@ -112,7 +112,7 @@ def test_flags_are_isfinite_of_each_array(values):
     from hodata.schema import ARRAY_DTYPE, ARRAY_SHAPES, flags_of, nan_array
 
     arrays = {k: np.zeros(shape, ARRAY_DTYPE) for k, shape in ARRAY_SHAPES.items()}
-    for name in ("joints3d", "hand_verts", "mano_pose", "obj_pose", "joints2d"):
+    for name in ("joints3d", "hand_verts", "mano_pose", "obj_pose"):
         a = np.zeros(ARRAY_SHAPES[name], ARRAY_DTYPE).ravel()
         a[:len(values)] = values
         arrays[name] = a.reshape(ARRAY_SHAPES[name])

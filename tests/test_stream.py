@@ -592,6 +592,12 @@ def test_hostile_samples_are_skipped_not_batched(outs, tmp_path, workers):
     assert int(batches[-1]["bad_samples"]) >= 21  # seven of every eight skipped, counted in the worker
 
 
+class _Pinned(torch.Tensor):
+    """A tensor that says it is pinned (what pin_memory=True hands the main process)."""
+
+    def is_pinned(self, *args, **kwargs):
+        return True
+
 def test_own_storage_copies_shared_views_and_keeps_pinned_tensors():
     """The main process gives each small tensor of a batch storage of its own, except the image
     and tensors already pinned (pin_memory copied those into page-locked storage of their own;
@@ -599,13 +605,9 @@ def test_own_storage_copies_shared_views_and_keeps_pinned_tensors():
     stood in for by one that reports itself pinned."""
     from hodata.stream import _own_storage
 
-    class Pinned(torch.Tensor):
-        def is_pinned(self, *args, **kwargs):
-            return True
-
     block = torch.arange(10.0)
     small, image = block[:4], block[4:]
-    pinned = torch.ones(3).as_subclass(Pinned)
+    pinned = torch.ones(3).as_subclass(_Pinned)
     out = _own_storage({"joints": small, "image": image, "K": pinned, "key": ["a"]})
     assert out["image"] is image and out["K"] is pinned and out["key"] == ["a"]
     assert out["joints"].untyped_storage().data_ptr() != block.untyped_storage().data_ptr()
@@ -775,15 +777,11 @@ def test_block_pool_sends_a_held_block_by_reference(monkeypatch):
     with pytest.raises(RuntimeError, match="does not hold"):
         pool.lend_image(stray)
 
-    class Pinned(torch.Tensor):
-        def is_pinned(self, *args, **kwargs):
-            return True
-
     # a batch pinned on its way (pin_memory=True) is a copy: its lease comes back at once, and the
     # copy is not remembered as the block
     _, lease3 = pool.take(256, 1)
     assert lease3.tolist() == [1, 1, 3]
-    pinned = {"image": torch.zeros(2, 3, dtype=torch.uint8).as_subclass(Pinned), "lease": lease3,
+    pinned = {"image": torch.zeros(2, 3, dtype=torch.uint8).as_subclass(_Pinned), "lease": lease3,
               "block": np.array([1, 1, 3], np.int64)}
     out = pool.lend_image(pinned)
     assert set(out) == {"image"} and pool.returned[1, 1] == 3 and pool.mapped[1, 1] == 0
