@@ -514,7 +514,9 @@ def train(cfg: dict, progress: bool = True) -> dict:
             if do_eval:  # before the checkpoint, so a resumed run has the same statistics
                 _recalibrate(net, cfg, si, state["step"], device, frozen, freeze_bn, amp_dtype)
                 recalibrated_at = state["step"]
-            if rank == 0:
+            # A run cut inside the epoch (max_steps) saves last.pt once, at its end, after the final
+            # recalibration: not here as well (a checkpoint is 0.3-0.9 GB)
+            if rank == 0 and epoch_complete:
                 save_checkpoint(last, net, opt, state, cfg)
             if do_eval:
                 result = evaluate(net, make_loader(cfg, eval_dirs, "eval", pin_memory=cuda), device,

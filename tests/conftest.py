@@ -99,10 +99,12 @@ def minus_val(dex_tree, tmp_path_factory):
         dex_tree, "minus-val", d / "minus-val", "--shard-size", "20")) / "minus-val"
 
 
-# The longest files first: under pytest-xdist (scripts/test.sh, whole files per worker) a long
-# file that starts last leaves the other core idle while it runs.
-LONGEST_FIRST = ("test_learnability.py", "test_model.py", "test_model_exchange.py", "test_stream.py", "test_s3.py",
-                 "test_oakink.py", "test_train_options.py", "test_browse.py", "test_model_options.py")
+# The longest files first (measured, 2026-12-18): under pytest-xdist (scripts/test.sh, whole files
+# per worker, --no-loadscope-reorder so that xdist keeps this order) a long file that starts last
+# leaves the other core idle while it runs.
+LONGEST_FIRST = ("test_learnability.py", "test_model_exchange.py", "test_stream.py", "test_s3.py", "test_model.py",
+                 "test_oakink.py", "test_writer.py", "test_verify.py", "test_cli_basics.py", "test_bad_input.py",
+                 "test_train_options.py", "test_remote.py", "test_dexycb_splits.py", "test_browse.py", "test_report.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -61,8 +61,9 @@ def test_a_short_training_beats_the_mean_predictor_on_held_out_data(obman_sets, 
     # batch 8, not the recipe's 16: for the same few CPU minutes, 150 steps of 8 learn more than
     # 80 of 16 (measured: 0.79x against 0.83x the mean predictor's hand error)
     cfg["loader"] = {**cfg["loader"], "batch_size": 8}
-    # both cores: this is the suite's longest test, so (first under xdist) it ends alone
-    torch.set_num_threads(2)
+    # One compute thread under xdist (tests/conftest.py), as every test: this test starts first
+    # (the longest file), beside the other worker's files, and two threads there spun on a
+    # shared core (254 s against ~100 s alone).
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = train(cfg, progress=False)

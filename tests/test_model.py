@@ -117,19 +117,32 @@ def test_forward_shapes_and_overfitting(mano_right, minus_val):
     assert base(batch["image"])["phi_hand"] is None
 
 
-def test_checkpoint_resumes_to_the_identical_next_loss(minus_val, tmp_path):
+def test_checkpoint_resumes_to_the_identical_next_loss(minus_val, tmp_path, monkeypatch):
+    import sys
+
     from hodata.model.train import train
 
-    def cfg(out, max_steps, workers=0):
+    def cfg(out, max_steps, workers=0, **kw):
         return {"name": "t", "out": str(out), "seed": 0, "mano_dir": "synthetic", "train": [str(minus_val)],
                 "model": {"node_features": 4, "object_classes": 20},
                 "loader": {"batch_size": 4, "num_workers": workers, "crop_size": 64, "epoch_batches": 3},
                 "bn_recalibration_batches": 2,  # the statistics, not their count, are tested elsewhere
-                "stages": [{"epochs": 2, "lr": 1e-4}], "max_steps": max_steps, "checkpoint_every": 1, "log_every": 1}
+                "stages": [{"epochs": 2, "lr": 1e-4}], "max_steps": max_steps, "log_every": 1, **kw}
 
+    # which checkpoints a run writes, at which step (each is ~0.25 GB: only the run that tests
+    # checkpoint_every writes the periodic ones)
+    module = sys.modules[train.__module__]
+    saved, save = [], module.save_checkpoint
+    monkeypatch.setattr(module, "save_checkpoint", lambda path, net, opt, state, c: (
+        saved.append((path.parent.name, path.name, state["step"])), save(path, net, opt, state, c)))
     with pytest.warns(UserWarning):
         full = train(cfg(tmp_path / "full", 5), progress=False)["log"]
-        train(cfg(tmp_path / "part", 4), progress=False)  # stops after step 4 (inside epoch 2)
+        train(cfg(tmp_path / "part", 4, checkpoint_every=2), progress=False)  # stops after step 4 (inside epoch 2)
+        # every 2 steps (2, 4), at the end of epoch 1 (step 3), and final.pt and last.pt at the end
+        # (statistics recalibrated); the cut inside epoch 2 adds none of its own
+        assert [(n, k) for d, n, k in saved if d == "part"] == [("last.pt", 2), ("last.pt", 3), ("last.pt", 4),
+                                                               ("final.pt", 4), ("last.pt", 4)]
+        assert [(n, k) for d, n, k in saved if d == "full"] == [("last.pt", 3), ("final.pt", 5), ("last.pt", 5)]
         state = torch.load(tmp_path / "part" / "last.pt", weights_only=True)["state"]["loader"]
         # the loader's place after 4 batches of 4 (one rank): 16 places into pass 0, or into pass 1
         # when a pass holds fewer than 5 batches; the epoch of 3 batches is 1 batch in

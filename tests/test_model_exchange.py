@@ -492,7 +492,7 @@ def _rounds(net, image, rounds: int = 5) -> tuple[list, list]:
 
 
 def test_a_trained_exchange_keeps_moving_past_two_rounds(mano_right, fixed_batch):
-    """The shipped model after 20 Adam steps on one batch, three seeds: each round up to P = 5
+    """The shipped model after 8 Adam steps on one batch, three seeds: each round up to P = 5
     still changes both histories, by far more than at initialisation (where the hand's history
     settles after two rounds, ‖Δh‖∞ ~ 1e-5: the first implementation's fixed point), and the
     second round moves the hand (P = 2 is not P = 1)."""
@@ -502,7 +502,9 @@ def test_a_trained_exchange_keeps_moving_past_two_rounds(mano_right, fixed_batch
         net = CollaborativeNet(mano_right, cfg).train()
         _, at_init = _rounds(net, fixed_batch["image"])
         opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 3e-4)
-        for _ in range(20):
+        # 8 steps: measured, the hand's rounds 3-5 then change >= 800x their change at
+        # initialisation (20x asserted), the object's >= 2e-3, the second round moves >= 3 mm
+        for _ in range(8):
             loss, _ = total_loss(net(fixed_batch["image"]), fixed_batch, cfg)
             opt.zero_grad()
             loss.backward()

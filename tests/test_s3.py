@@ -103,8 +103,11 @@ def test_kill_and_resume_and_partitions_on_two_machines(s3, dex_tree, local_ref,
     deadline = time.time() + 120
     while time.time() < deadline:
         s3.invalidate_cache()
-        if len([p for p in s3.ls("bucket/k") if p.endswith("_stats.json")]) >= 2 if s3.exists("bucket/k") else False:
-            break
+        try:
+            if len([p for p in s3.ls("bucket/k") if p.endswith("_stats.json")]) >= 2:
+                break
+        except FileNotFoundError:  # nothing there yet, or only the write probe, deleted between two calls
+            pass
         time.sleep(0.1)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate()
