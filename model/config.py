@@ -102,9 +102,11 @@ class ModelConfig:
     asso_scaled: bool = False
     # How L_asso is weighed: "gradient" (default) sets its weight every step so that its gradient
     # on the messages is asso_share x the reconstruction terms' there (see model/losses.py);
-    # "fixed" uses loss_weights["asso"].
+    # "fixed" uses loss_weights["asso"]. 0.5, not 0.1: at 0.1 the term rose over every
+    # learnability run (the reconstruction alone shapes the messages); at 0.5 it falls, with the
+    # same reconstruction within the seeds' spread (model/README.md).
     asso_balance: str = "gradient"
-    asso_share: float = 0.1
+    asso_share: float = 0.5
     # Weights of the summed loss. The reconstruction terms are mm² (obman_train's units, ~1e2-1e4
     # during training); the associative term lies in [0, B], so it carries a weight that makes its
     # gradient count next to them.
