@@ -234,11 +234,26 @@ def test_samples_read_by_offset_are_the_tar_members_across_evictions_and_process
     monkeypatch.setattr(output_module, "OFFSET_TABLES_KEPT", 1)
     o = Output.open(out160)
     keys = sorted(expected)[::7] + sorted(expected)[::-5]  # back and forth over the shards
-    before = len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else None
+    linux = os.path.isdir("/proc/self/fd")
+
+    def open_shards() -> list[str]:
+        """This process's descriptors on the output's shards (other descriptors come and go with
+        whatever else the test worker ran before)."""
+        names = []
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                target = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:  # the listing's own descriptor, closed already
+                continue
+            if target.startswith(str(out160)) and target.endswith(".tar"):
+                names.append(target)
+        return names
+
+    assert not linux or open_shards() == []
     for k in keys:
         assert o.fields(k) == expected[k], k
-    if before is not None:  # every descriptor but the kept shard's is closed again
-        assert len(os.listdir("/proc/self/fd")) <= before + 1
+    if linux:  # every descriptor but the kept shard's is closed again
+        assert len(open_shards()) == 1
     ctx = multiprocessing.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_fields_in_a_fresh_process, args=(o, keys[:6], q))
@@ -246,13 +261,13 @@ def test_samples_read_by_offset_are_the_tar_members_across_evictions_and_process
     got = q.get(timeout=120)
     p.join(60)
     assert got == [expected[k] for k in keys[:6]]
-    if before is not None:  # an Output dropped closes the one descriptor it still held
+    if linux:  # an Output dropped closes the one descriptor it still held
         import gc
 
-        held = len(os.listdir("/proc/self/fd"))
+        assert len(open_shards()) == 1
         del o
         gc.collect()
-        assert len(os.listdir("/proc/self/fd")) == held - 1
+        assert open_shards() == []
 
 
 # --- the plan's stages one at a time (gaps a mutmut run over hodata/stream/plan.py showed) ----
