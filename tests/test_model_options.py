@@ -152,6 +152,41 @@ def test_bounded_messages_normalise_the_message_and_only_that(mano_right, batch,
     assert float(net.gate_hand.detach()) == 0.25  # the gate is kept either way
 
 
+def test_a_step_on_the_shipped_loss_lowers_the_associative_term(mano_right, batch):
+    """Over training the balanced term should fall (model/README.md), so the shipped loss must
+    minimise it: the same small gradient step taken on the shipped loss (asso_share 0.5) and on
+    the reconstruction alone (asso_share 0) from the same network leaves L_asso lower after the
+    first — by the term's own part of the step, lr·w·‖∇L_asso‖² to first order. Both gates open,
+    as above: with the hand's at 0 the first step's balanced weight is 0."""
+    from hodata.model.losses import association_matrix, associative_loss
+
+    def l_asso(out, cfg):
+        P = association_matrix(out["phi_hand"], out["phi_obj"], cfg.asso_temperature)
+        return float(associative_loss(None, None, cfg.object_classes, P=P))
+
+    shipped = ModelConfig().asso_share
+    assert shipped > 0
+    after, lr = {}, None
+    for share in (shipped, 0.0):
+        net = _net(mano_right, hand_message_gate_init=None).train()
+        cfg = ModelConfig(object_classes=20, asso_share=share)
+        params = [p for n, p in net.named_parameters() if n.startswith(("gconv_hand.", "gconv_obj."))]
+        out = net(batch["image"])
+        before = l_asso(out, cfg)
+        loss, stats = total_loss(out, batch, cfg)
+        grads = torch.autograd.grad(loss, params)
+        if lr is None:  # one step size for both: at most 1e-4 on any weight
+            lr = 1e-4 / max(float(g.abs().max()) for g in grads)
+            assert float(stats["asso_weight"]) > 0
+        with torch.no_grad():
+            for p, g in zip(params, grads):
+                p -= lr * g
+            after[share] = l_asso(net(batch["image"]), cfg)
+    # (not "below where it started": at this share the reconstruction's part of the step, twice
+    # the term's on the messages, can raise L_asso more, measured 1.6415 -> 1.6462 here)
+    assert after[shipped] < after[0.0], (before, after)
+
+
 def test_asso_balance_and_share_set_the_gradient_share(mano_right, batch):
     # both gates open: at initialisation the hand's regressors start at zero, so with the hand's
     # gate at 0 (the shipped start) the messages get no reconstruction gradient and L_asso's
