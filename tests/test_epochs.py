@@ -236,24 +236,25 @@ def test_samples_read_by_offset_are_the_tar_members_across_evictions_and_process
     keys = sorted(expected)[::7] + sorted(expected)[::-5]  # back and forth over the shards
     linux = os.path.isdir("/proc/self/fd")
 
-    def open_shards() -> list[str]:
+    def open_shards() -> set[str]:
         """This process's descriptors on the output's shards (other descriptors come and go with
         whatever else the test worker ran before)."""
-        names = []
+        fds = set()
         for fd in os.listdir("/proc/self/fd"):
             try:
                 target = os.readlink(f"/proc/self/fd/{fd}")
             except OSError:  # the listing's own descriptor, closed already
                 continue
             if target.startswith(str(out160)) and target.endswith(".tar"):
-                names.append(target)
-        return names
+                fds.add(fd)
+        return fds
 
-    assert not linux or open_shards() == []
+    already = open_shards() if linux else set()  # an earlier test's Output not yet collected
     for k in keys:
         assert o.fields(k) == expected[k], k
     if linux:  # every descriptor but the kept shard's is closed again
-        assert len(open_shards()) == 1
+        held = open_shards() - already
+        assert len(held) == 1
     ctx = multiprocessing.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_fields_in_a_fresh_process, args=(o, keys[:6], q))
@@ -264,10 +265,10 @@ def test_samples_read_by_offset_are_the_tar_members_across_evictions_and_process
     if linux:  # an Output dropped closes the one descriptor it still held
         import gc
 
-        assert len(open_shards()) == 1
+        assert held <= open_shards()
         del o
         gc.collect()
-        assert open_shards() == []
+        assert not held & open_shards()
 
 
 # --- the plan's stages one at a time (gaps a mutmut run over hodata/stream/plan.py showed) ----

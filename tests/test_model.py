@@ -133,8 +133,12 @@ def test_checkpoint_resumes_to_the_identical_next_loss(minus_val, tmp_path, monk
     # checkpoint_every writes the periodic ones)
     module = sys.modules[train.__module__]
     saved, save = [], module.save_checkpoint
-    monkeypatch.setattr(module, "save_checkpoint", lambda path, net, opt, state, c: (
-        saved.append((path.parent.name, path.name, state["step"])), save(path, net, opt, state, c)))
+
+    def recorded_save(path, net, opt, state, c):
+        saved.append((path.parent.name, path.name, state["step"]))
+        save(path, net, opt, state, c)
+
+    monkeypatch.setattr(module, "save_checkpoint", recorded_save)
     with pytest.warns(UserWarning):
         full = train(cfg(tmp_path / "full", 5), progress=False)["log"]
         train(cfg(tmp_path / "part", 4, checkpoint_every=2), progress=False)  # stops after step 4 (inside epoch 2)

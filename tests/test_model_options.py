@@ -158,12 +158,6 @@ def test_a_step_on_the_shipped_loss_lowers_the_associative_term(mano_right, batc
     the reconstruction alone (asso_share 0) from the same network leaves L_asso lower after the
     first — by the term's own part of the step, lr·w·‖∇L_asso‖² to first order. Both gates open,
     as above: with the hand's at 0 the first step's balanced weight is 0."""
-    from hodata.model.losses import association_matrix, associative_loss
-
-    def l_asso(out, cfg):
-        P = association_matrix(out["phi_hand"], out["phi_obj"], cfg.asso_temperature)
-        return float(associative_loss(None, None, cfg.object_classes, P=P))
-
     shipped = ModelConfig().asso_share
     assert shipped > 0
     after, lr = {}, None
@@ -171,9 +165,8 @@ def test_a_step_on_the_shipped_loss_lowers_the_associative_term(mano_right, batc
         net = _net(mano_right, hand_message_gate_init=None).train()
         cfg = ModelConfig(object_classes=20, asso_share=share)
         params = [p for n, p in net.named_parameters() if n.startswith(("gconv_hand.", "gconv_obj."))]
-        out = net(batch["image"])
-        before = l_asso(out, cfg)
-        loss, stats = total_loss(out, batch, cfg)
+        loss, stats = total_loss(net(batch["image"]), batch, cfg)
+        before = float(stats["asso"])
         grads = torch.autograd.grad(loss, params)
         if lr is None:  # one step size for both: at most 1e-4 on any weight
             lr = 1e-4 / max(float(g.abs().max()) for g in grads)
@@ -181,7 +174,7 @@ def test_a_step_on_the_shipped_loss_lowers_the_associative_term(mano_right, batc
         with torch.no_grad():
             for p, g in zip(params, grads):
                 p -= lr * g
-            after[share] = l_asso(net(batch["image"]), cfg)
+            after[share] = float(total_loss(net(batch["image"]), batch, cfg)[1]["asso"])
     # (not "below where it started": at this share the reconstruction's part of the step, twice
     # the term's on the messages, can raise L_asso more, measured 1.6415 -> 1.6462 here)
     assert after[shipped] < after[0.0], (before, after)

@@ -598,6 +598,7 @@ class _Pinned(torch.Tensor):
     def is_pinned(self, *args, **kwargs):
         return True
 
+
 def test_own_storage_copies_shared_views_and_keeps_pinned_tensors():
     """The main process gives each small tensor of a batch storage of its own, except the image
     and tensors already pinned (pin_memory copied those into page-locked storage of their own;
