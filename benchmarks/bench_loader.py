@@ -14,9 +14,10 @@ F = 7 gives 5,600 frames) converted to shards (s0-train + s0-val), in one run:
     row, with whole-image decoding (region_decode=False), and as a third, with the replacement
     sampling that was the default before exact epochs (the "before" of the epoch plan), and as a
     fourth with every batch's block handed to the main process whole, as a file descriptor (the
-    "before" of BlockPool.by_reference), and as a fifth with the training default's augmentation
-    (crop jitter, scale, rotation, colour jitter: more work a sample than the peers do); each with
-    the mean anonymous memory of its workers;
+    "before" of BlockPool.by_reference), as a fifth with the region decoded as BGR and warped on
+    three channels (the "before" of crops.REGION_CHANNELS = 4, BGRX), and as a sixth with the
+    training default's augmentation (crop jitter, scale, rotation, colour jitter: more work a
+    sample than the peers do); each with the mean anonymous memory of its workers;
 (c) the decode limit: decoding the same JPEG bytes in full in a tight loop, one process, with
     OpenCV (the decoder of the webdataset peer) and with simplejpeg (hodata's full-size
     decoder: the same pixels, faster);
@@ -102,6 +103,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="warm runs of each pipeline, interleaved; medians")
     a = ap.parse_args()
     from hodata.sources.dexycb import DexYCB
+    from hodata import crops
     from hodata.stream import BlockPool, LoaderConfig, make_loader
     from hodata.output import MANIFEST, Output
     from hodata.conversion import ConvertOptions, convert
@@ -144,19 +146,21 @@ def main() -> int:
                                                  shuffle=True, num_workers=W, drop_last=True,
                                                  generator=torch.Generator().manual_seed(0)), B)
 
-    def run_b(cold, W, region=True, sampling="epoch", whole_blocks=False, augment=False):
+    def run_b(cold, W, region=True, sampling="epoch", whole_blocks=False, augment=False, channels=None):
         if cold:
             evict(shard_files)
         cfg = LoaderConfig(dirs=outs, batch_size=B, num_workers=W, augment=augment, epoch_batches=n_batches,
                            shuffle_buffer=500, crop_size=a.crop, region_decode=region, sampling=sampling)
         loader = make_loader(cfg)
-        by_reference = BlockPool.by_reference
+        by_reference, region_channels = BlockPool.by_reference, crops.REGION_CHANNELS
         if whole_blocks:  # the transport before by_reference: every batch's block handed over whole
             BlockPool.by_reference = lambda self, batch, lease: batch
+        if channels:  # 3: the region decoded as BGR and warped on three channels, as before BGRX
+            crops.REGION_CHANNELS = channels
         try:
             rates = timed(loader, B)  # the workers start (fork) here, with the transport as set
         finally:
-            BlockPool.by_reference = by_reference
+            BlockPool.by_reference, crops.REGION_CHANNELS = by_reference, region_channels
         return (*rates, _worker_memory_mb(loader))
 
     def run_d(cold, W):
@@ -204,7 +208,7 @@ def main() -> int:
         return len(jpegs) / (time.perf_counter() - t)
 
     # The crop rectangles of the same frames, for the region decoder's own rate (decode only).
-    from hodata import crops, schema
+    from hodata import schema
     from hodata.tario import iter_tar_samples
 
     region_jobs = []
@@ -241,7 +245,8 @@ def main() -> int:
         for cold in (False, True):
             label = f"{'cold' if cold else 'warm'}, {workers} worker{'s' if workers > 1 else ''}"
             reps = 1 if cold else a.repeats
-            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "b_repl", "b_sent", "b_aug", "d", "e")}
+            m: dict[str, list] = {k: [] for k in ("c", "cs", "cr", "a", "b", "b_whole", "b_repl", "b_sent", "b_bgr",
+                                               "b_aug", "d", "e")}
             for r in range(reps):  # interleaved, so the machine's drift hits every pipeline alike
                 m["c"].append(run_c())
                 m["cs"].append(run_c_simplejpeg())
@@ -253,6 +258,7 @@ def main() -> int:
                 m["b_whole"].append(run_b(cold, workers, region=False))
                 m["b_repl"].append(run_b(cold, workers, sampling="replacement"))
                 m["b_sent"].append(run_b(cold, workers, whole_blocks=True))
+                m["b_bgr"].append(run_b(cold, workers, channels=3))
                 m["b_aug"].append(run_b(cold, workers, augment=True))
                 m["d"].append(run_d(cold, workers))
                 if litdata is not None:
@@ -261,7 +267,7 @@ def main() -> int:
             cr = median(m["cr"]) if m["cr"] else None
             run = {"workers": workers, "cold": cold, "decode_limit": c, "decode_limit_simplejpeg": cs,
                    "region_decode_rate": cr}
-            for k in ("a", "b", "b_whole", "b_repl", "b_sent", "b_aug", "d", "e"):
+            for k in ("a", "b", "b_whole", "b_repl", "b_sent", "b_bgr", "b_aug", "d", "e"):
                 if m[k]:
                     run[k + "_total"] = median(x[0] for x in m[k])
                     run[k + "_steady"] = median(x[1] for x in m[k])
@@ -290,6 +296,10 @@ def main() -> int:
             run["by_reference_gain"] = fb / fs
             print(f"[{label}]   (b) hodata, every batch's block sent whole (before) {fs:4.0f} ({run['b_sent_total']:.0f})"
                   f"   by reference / whole {fb / fs:.2f}")
+            f3 = run["b_bgr_steady"]
+            run["bgrx_gain"] = fb / f3
+            print(f"[{label}]   (b) hodata, the region as BGR, a 3-channel warp (before) {f3:4.0f} "
+                  f"({run['b_bgr_total']:.0f})   BGRX / BGR {fb / f3:.2f}")
             f_aug = run["b_aug_steady"]
             print(f"[{label}]   (b) hodata, the training default (augmentation on) {f_aug:4.0f} ({run['b_aug_total']:.0f})"
                   f"   {f_aug / fb:.2f}x augmentation off")

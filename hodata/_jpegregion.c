@@ -62,15 +62,20 @@ static void region_setup(struct jpeg_decompress_struct *cinfo, struct region_err
 static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
 {
     (void)self;
-    static char *keywords[] = {"data", "x0", "y0", "x1", "y1", "width", "height", "denom", NULL};
+    static char *keywords[] = {"data", "x0", "y0", "x1", "y1", "width", "height", "denom", "channels", NULL};
     Py_buffer data;
-    int x0, y0, x1, y1, width, height, denom = 1;
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "y*iiiiii|i", keywords, &data, &x0, &y0, &x1, &y1,
-                                     &width, &height, &denom))
+    int x0, y0, x1, y1, width, height, denom = 1, channels = 3;
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "y*iiiiii|ii", keywords, &data, &x0, &y0, &x1, &y1,
+                                     &width, &height, &denom, &channels))
         return NULL;
     if (denom != 1 && denom != 2 && denom != 4 && denom != 8) {
         PyBuffer_Release(&data);
         PyErr_SetString(PyExc_ValueError, "denom must be 1, 2, 4 or 8");
+        return NULL;
+    }
+    if (channels != 3 && channels != 4) {
+        PyBuffer_Release(&data);
+        PyErr_SetString(PyExc_ValueError, "channels must be 3 or 4");
         return NULL;
     }
 
@@ -109,7 +114,11 @@ static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
         PyErr_SetString(PyExc_ValueError, "JPEG colour space is neither YCbCr nor greyscale");
         return NULL;
     }
-    cinfo.out_color_space = JCS_EXT_BGR;  /* OpenCV's channel order; greyscale is replicated */
+    /* OpenCV's channel order; greyscale is replicated. BGRX (channels = 4) pads each pixel with a
+     * fourth byte of no defined value: OpenCV's bilinear warp of 4-channel pixels is vectorised
+     * and of 3-channel ones is not, so a padded region warps in ~0.7x the time, to the same
+     * three channels. */
+    cinfo.out_color_space = channels == 4 ? JCS_EXT_BGRX : JCS_EXT_BGR;
     cinfo.scale_num = 1;
     cinfo.scale_denom = (unsigned int)denom;
     jpeg_calc_output_dimensions(&cinfo);
@@ -132,7 +141,7 @@ static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
     if (xoff != 0 || cropped_width != cinfo.output_width)
         jpeg_crop_scanline(&cinfo, &xoff, &cropped_width);  /* moves xoff left to an iMCU boundary */
     rows = y1 - y0;
-    out = PyByteArray_FromStringAndSize(NULL, (Py_ssize_t)cropped_width * 3 * rows);
+    out = PyByteArray_FromStringAndSize(NULL, (Py_ssize_t)cropped_width * channels * rows);
     if (out == NULL) {
         jpeg_destroy_decompress(&cinfo);
         PyBuffer_Release(&data);
@@ -140,7 +149,7 @@ static PyObject *decode_region(PyObject *self, PyObject *args, PyObject *kwargs)
     }
     {
         unsigned char *volatile dst = (unsigned char *)PyByteArray_AS_STRING(out);
-        const size_t stride = (size_t)cropped_width * 3;
+        const size_t stride = (size_t)cropped_width * (size_t)channels;
         /* libjpeg's calls below can longjmp; the GIL is taken back on that path too */
         PyThreadState *state = PyEval_SaveThread();
         if (setjmp(err.jump)) {
@@ -237,10 +246,11 @@ static PyMethodDef methods[] = {
      "single-scan JPEG's entropy-coded data (a multi-scan one: its header only, and multiple_scans is\n"
      "True); ValueError with libjpeg's message otherwise."},
     {"decode_region", (PyCFunction)(void (*)(void))decode_region, METH_VARARGS | METH_KEYWORDS,
-     "decode_region(data, x0, y0, x1, y1, width, height, denom=1) -> (bytearray, x, y, w, h)\n\n"
-     "BGR pixels of rows y0..y1-1 and (at least) columns x0..x1-1 of the JPEG decoded at 1/denom\n"
-     "scale; x <= x0 is where the returned columns start (an iMCU boundary). width and height are\n"
-     "the full-size image's expected dimensions. ValueError when the bytes do not decode."},
+     "decode_region(data, x0, y0, x1, y1, width, height, denom=1, channels=3) -> (bytearray, x, y, w, h)\n\n"
+     "BGR pixels (channels=4: BGRX, the fourth byte undefined) of rows y0..y1-1 and (at least)\n"
+     "columns x0..x1-1 of the JPEG decoded at 1/denom scale; x <= x0 is where the returned columns\n"
+     "start (an iMCU boundary). width and height are the full-size image's expected dimensions.\n"
+     "ValueError when the bytes do not decode."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -64,6 +64,14 @@ def crop_transform(sample: schema.Sample, cfg, rng: np.random.Generator | None):
 
 _REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
 
+# render_crop decodes a region as BGRX (4) rather than BGR (3): OpenCV's bilinear warp is
+# vectorised for four channels and not for three (a 256² crop: ~120 against ~165 µs a sample,
+# one thread), each channel is interpolated on its own, so the three kept are the 3-channel
+# warp's bit for bit, and the plane split of four channels is the faster one too (~10 against
+# ~28 µs); the fourth byte costs the decoder ~15 µs. benchmarks/bench_loader.py sets 3 for its
+# "before" row.
+REGION_CHANNELS = 4
+
 # Each thread's warp output, reused crop after crop: every step after the warp copies out of it
 # (the plane split, the jitter, the mirror), and a fresh (S, S, 3) array a crop cost ~20 µs of
 # allocation and page faults (measured at S = 256).
@@ -92,7 +100,8 @@ def _source_box(A: np.ndarray, out_size: int, width: int, height: int, margin: i
 
 
 def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True, out_size: int | None = None,
-                    image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    image_size: tuple[int, int] | None = None,
+                    channels: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """(BGR image, affine from that image to the crop): only what the crop needs is decoded.
 
     * Reduced scale: when the crop shrinks the image by a factor >= 2 and the bytes are JPEG, the
@@ -108,7 +117,8 @@ def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True, out_size: 
 
     The returned affine includes both maps, so the crop's geometry — and K_crop, which never sees
     the decoded size — is unchanged. PNG is always decoded in full (OpenCV's reduced PNG read
-    subsamples without filtering)."""
+    subsamples without filtering). ``channels=4``: a region comes as BGRX (its fourth byte
+    undefined; a full decode is still BGR), which OpenCV warps faster (``render_crop``)."""
     scale = math.sqrt(abs(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]))  # crop pixels per source pixel
     is_jpeg = images.is_jpeg(data)
     r = 1
@@ -123,7 +133,7 @@ def decode_for_crop(data: bytes, A: np.ndarray, reduced: bool = True, out_size: 
     if is_jpeg and out_size is not None and image_size is not None and images.REGION_DECODE:
         w, h = -(-image_size[0] // r), -(-image_size[1] // r)  # libjpeg rounds scaled sizes up
         box = _source_box(A, out_size, w, h)
-        got = images.decode_region(data, box, image_size, r) if box is not None else None
+        got = images.decode_region(data, box, image_size, r, channels) if box is not None else None
         if got is not None:
             region, x, y = got
             A_region = A.copy()
@@ -195,8 +205,8 @@ def render_crop(sample: schema.Sample, plan: dict, cfg, image_out: np.ndarray | 
             A_crop = np.array([[-1.0, 0.0, S - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ A_crop
         return {"jpeg": sample.image, "crop_affine": A_crop[:2],
                 "crop_jitter": np.asarray(NO_JITTER if jitter is None else jitter, np.float64), "crop_size": np.int64(S)}
-    img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode,
-                                 S if cfg.region_decode else None, (sample.width, sample.height))
+    img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode, S if cfg.region_decode else None,
+                                 (sample.width, sample.height), channels=REGION_CHANNELS)
     dst = _warp_buffer(S, img.shape[2]) if img.ndim == 3 and img.dtype == np.uint8 else None
     crop = cv2.warpAffine(img, A_img, (S, S), dst=dst, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     # Every step below keeps the crop contiguous: a reversed numpy view (crop[:, ::-1] for the
@@ -205,7 +215,8 @@ def render_crop(sample: schema.Sample, plan: dict, cfg, image_out: np.ndarray | 
     # time per mirrored (left-hand) sample.
     order = "bgr"
     if jitter is not None:
-        crop, order = color_jitter(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB), jitter), "rgb"
+        to_rgb = cv2.COLOR_BGRA2RGB if crop.shape[2] == 4 else cv2.COLOR_BGR2RGB
+        crop, order = color_jitter(cv2.cvtColor(crop, to_rgb), jitter), "rgb"
     if plan["flipped"]:
         crop = cv2.flip(crop, 1)
     if image_out is None:
@@ -306,11 +317,25 @@ def rgb_planes(image: np.ndarray, out: np.ndarray | None = None, order: str = "b
     """BGR (or, with ``order="rgb"``, RGB) (H, W, 3) -> RGB (3, H, W), contiguous, in ``out``
     when given: cv2.split writes straight into the planes (4x faster than numpy's strided
     copy). ``image`` should be contiguous: OpenCV copies a strided view element by element
-    first."""
+    first. A fourth channel (BGRX, RGBX) is dropped."""
     if out is None:
         out = np.empty((3, *image.shape[:2]), np.uint8)
-    cv2.split(image, [out[2], out[1], out[0]] if order == "bgr" else [out[0], out[1], out[2]])
+    planes = [out[2], out[1], out[0]] if order == "bgr" else [out[0], out[1], out[2]]
+    if image.ndim == 3 and image.shape[2] == 4:
+        planes.append(_spare_plane(image.shape[:2]))
+    cv2.split(image, planes)
     return out
+
+
+_spare_planes = threading.local()
+
+
+def _spare_plane(shape: tuple[int, int]) -> np.ndarray:
+    """Each thread's reused sink for the fourth plane of a BGRX split."""
+    buf = getattr(_spare_planes, "buf", None)
+    if buf is None or buf.shape != shape:
+        buf = _spare_planes.buf = np.empty(shape, np.uint8)
+    return buf
 
 
 NO_JITTER = (1.0, 1.0, 1.0, 0.0)  # brightness, contrast and saturation factors, hue shift (OpenCV units)

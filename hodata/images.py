@@ -214,7 +214,7 @@ def _decode_jpeg(data: bytes, flags: int) -> np.ndarray | None:
 
 
 def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, int],
-                  denom: int = 1) -> tuple[np.ndarray, int, int] | None:
+                  denom: int = 1, channels: int = 3) -> tuple[np.ndarray, int, int] | None:
     """(BGR pixels, x, y) of the JPEG's region ``box`` = (x0, y0, x1, y1) in the image decoded at
     1/``denom`` scale, placed at (x, y) of that image: only those rows and columns are
     inverse-transformed, and nothing below y1 is read. ``size`` is the full-size (width, height)
@@ -223,7 +223,9 @@ def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, 
     full decode where they are not the image's own edge (libjpeg's horizontal chroma upsampling
     lacks its neighbour there); every other pixel is the full decode's exactly. None where the
     region decoder is not built, the bytes are not a YCbCr/greyscale JPEG or do not decode:
-    callers then decode in full (and ``decode`` gives the error)."""
+    callers then decode in full (and ``decode`` gives the error). ``channels=4``: BGRX pixels,
+    (h, w, 4) with a fourth byte of no defined value, for a warp that is faster on four channels
+    (``crops.render_crop``)."""
     if _jpegregion is None or not is_jpeg(data):
         return None
     try:
@@ -233,10 +235,10 @@ def decode_region(data: bytes, box: tuple[int, int, int, int], size: tuple[int, 
     except SampleError:
         return None  # decode() then refuses it with the reason
     try:
-        buf, x, y, w, h = _jpegregion.decode_region(data, *box, size[0], size[1], denom)
+        buf, x, y, w, h = _jpegregion.decode_region(data, *box, size[0], size[1], denom, channels)
     except ValueError:
         return None
-    return np.frombuffer(buf, np.uint8).reshape(h, w, 3), x, y
+    return np.frombuffer(buf, np.uint8).reshape(h, w, channels), x, y
 
 
 def decode(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:

@@ -182,7 +182,8 @@ class Output:
     cache: object = field(default=None, repr=False)  # hodata.remote.ShardCache of a remote output
     _files: dict = field(default_factory=dict, repr=False)   # remote output: name -> fetched local copy
     _folder: Path | None = field(default=None, repr=False)   # where those copies are
-    _shard_paths: dict = field(default_factory=dict, repr=False)  # remote output: shard name -> cached file
+    # shard name -> its file: for a remote output the cached copy, for a local one its path
+    _shard_paths: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def open(cls, d, *, require_shards: bool = True, cache=None) -> "Output":
@@ -248,9 +249,12 @@ class Output:
         """The local file of a shard (a name, or an entry of ``shards``): a remote shard is
         fetched through the cache, under a name that includes its sha256, so a re-converted
         output never reads a stale copy."""
-        name = str(shard).rstrip("/").rsplit("/", 1)[-1]
         if not self.is_remote:
-            return self.dir / name
+            local = self._shard_paths.get(shard)
+            if local is None:  # built once a shard: a Path join costs ~5 µs, a by-offset read ~14
+                local = self._shard_paths[shard] = self.dir / str(shard).rstrip("/").rsplit("/", 1)[-1]
+            return local
+        name = str(shard).rstrip("/").rsplit("/", 1)[-1]
         if self.cache is None:
             from hodata import remote
 

@@ -91,6 +91,10 @@ def test_region_decode_gives_the_full_decodes_pixels():
                 lo = 0 if x == 0 else 1  # the outermost columns lack their chroma neighbour
                 hi = px.shape[1] - (0 if x + px.shape[1] == rw else 1)
                 assert np.array_equal(px[:, lo:hi], ref[y:y + px.shape[0], x + lo:x + hi]), (box, denom)
+                # BGRX: the same place and the same three channels, then one byte of padding
+                px4, x4, y4 = images.decode_region(data, box, (w, h), denom, channels=4)
+                assert (x4, y4, px4.shape) == (x, y, (*px.shape[:2], 4))
+                assert np.array_equal(px4[:, lo:hi, :3], ref[y:y + px.shape[0], x + lo:x + hi]), (box, denom)
 
 
 def test_region_decode_refuses_what_it_should_not_decode():

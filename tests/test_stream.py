@@ -343,6 +343,39 @@ def test_region_decoding_gives_the_full_decodes_crop(depth, crop_size, jitter):
         assert (full["image"] > 0).any()
 
 
+def test_the_four_channel_warp_gives_the_three_channel_crop():
+    """render_crop decodes a region as BGRX and warps four channels (the faster warp). Its crop
+    must be the one the plain chain gives: the region as BGR, OpenCV's 3-channel warp, then the
+    jitter, the mirror and RGB planes done by numpy. Bit for bit, with and without the jitter
+    and the mirror, at both reduced and full scale."""
+    from test_images import _require_region_decoder
+
+    from hodata import crops
+
+    _require_region_decoder()
+    rng = np.random.default_rng(11)
+    s = _gradient_sample(rng, ".jpg", 0.6, texture=True)
+    checked = 0
+    for trial in range(8):
+        jitter = (0.3, 0.3, 0.3, 0.05) if trial % 2 else ()
+        cfg = LoaderConfig(dirs=[], color_jitter=jitter, rotation=0.5, crop_size=64 if trial < 4 else 256,
+                           center_jitter=0.3, flip_left=True)
+        plan = crops.crop_plan(s, cfg, np.random.default_rng(trial))
+        plan["flipped"] = trial in (2, 3, 6, 7)
+        got = crops.render_crop(s, plan, cfg)["image"]
+        img, A = crops.decode_for_crop(s.image, plan["A"], cfg.reduced_decode, cfg.crop_size, (s.width, s.height))
+        assert img.shape[2] == 3
+        ref = cv2.warpAffine(img, A, (cfg.crop_size,) * 2, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        ref = ref[..., ::-1]  # RGB
+        if plan["jitter"] is not None:
+            ref = crops.color_jitter(np.ascontiguousarray(ref), plan["jitter"])
+        if plan["flipped"]:
+            ref = ref[:, ::-1]
+        np.testing.assert_array_equal(got, ref.transpose(2, 0, 1), err_msg=f"trial {trial}")
+        checked += (got > 0).any()
+    assert checked == 8
+
+
 def test_decode_sample_with_plain_webdataset_and_wids(dex_tree, tmp_path):
     """Read an output with depth and segmentation through webdataset and wids, decode with
     hodata.decoders.decode_sample, and compare with independent readings of the source files."""

@@ -180,6 +180,13 @@ def test_offsets_index_regular_members_and_stop_at_damage(tmp_path):
     assert sample_offsets(cut) == {"a": {"meta.json": table["a"]["meta.json"]}}
     with pytest.raises(TarFormatError, match="x.npy truncated"):
         read_members(cut, table["a"])
+    # cut inside the header of b.meta.json, just after a's last member, and at a block edge
+    b_header = table["b"]["meta.json"][0] - 512
+    for end in (b_header + 100, b_header):
+        cut.write_bytes(data[:end])
+        assert sample_offsets(cut) == {"a": table["a"]}, end
+    cut.write_bytes(b"")  # an empty file: nothing indexed, no error
+    assert sample_offsets(cut) == {}
 
 
 def test_the_writer_makes_the_bytes_tarfile_makes():
