@@ -72,16 +72,19 @@ _REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 
 # "before" row.
 REGION_CHANNELS = 4
 
-# Each thread's warp output, reused crop after crop: every step after the warp copies out of it
-# (the plane split, the jitter, the mirror), and a fresh (S, S, 3) array a crop cost ~20 µs of
-# allocation and page faults (measured at S = 256).
-_warp_buffers = threading.local()
+# Each thread's scratch arrays, reused crop after crop: the warp's output (every step after the
+# warp copies out of it: the plane split, the jitter, the mirror; a fresh (S, S, 3) array a crop
+# cost ~20 µs of allocation and page faults, measured at S = 256) and the sink for the fourth
+# plane of a BGRX split.
+_scratch = threading.local()
 
 
-def _warp_buffer(size: int, channels: int) -> np.ndarray:
-    buf = getattr(_warp_buffers, "buf", None)
-    if buf is None or buf.shape != (size, size, channels):
-        buf = _warp_buffers.buf = np.empty((size, size, channels), np.uint8)
+def _scratch_buffer(role: str, shape: tuple[int, ...]) -> np.ndarray:
+    """This thread's uint8 array of ``shape`` for ``role``, made again only when the shape changes."""
+    buf = getattr(_scratch, role, None)
+    if buf is None or buf.shape != shape:
+        buf = np.empty(shape, np.uint8)
+        setattr(_scratch, role, buf)
     return buf
 
 
@@ -207,7 +210,7 @@ def render_crop(sample: schema.Sample, plan: dict, cfg, image_out: np.ndarray | 
                 "crop_jitter": np.asarray(NO_JITTER if jitter is None else jitter, np.float64), "crop_size": np.int64(S)}
     img, A_img = decode_for_crop(sample.image, A, cfg.reduced_decode, S if cfg.region_decode else None,
                                  (sample.width, sample.height), channels=REGION_CHANNELS)
-    dst = _warp_buffer(S, img.shape[2]) if img.ndim == 3 and img.dtype == np.uint8 else None
+    dst = _scratch_buffer("warp", (S, S, img.shape[2])) if img.ndim == 3 and img.dtype == np.uint8 else None
     crop = cv2.warpAffine(img, A_img, (S, S), dst=dst, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     # Every step below keeps the crop contiguous: a reversed numpy view (crop[:, ::-1] for the
     # mirror, [..., ::-1] for the channel order) makes the plane split a strided copy, measured
@@ -322,20 +325,9 @@ def rgb_planes(image: np.ndarray, out: np.ndarray | None = None, order: str = "b
         out = np.empty((3, *image.shape[:2]), np.uint8)
     planes = [out[2], out[1], out[0]] if order == "bgr" else [out[0], out[1], out[2]]
     if image.ndim == 3 and image.shape[2] == 4:
-        planes.append(_spare_plane(image.shape[:2]))
+        planes.append(_scratch_buffer("spare_plane", image.shape[:2]))
     cv2.split(image, planes)
     return out
-
-
-_spare_planes = threading.local()
-
-
-def _spare_plane(shape: tuple[int, int]) -> np.ndarray:
-    """Each thread's reused sink for the fourth plane of a BGRX split."""
-    buf = getattr(_spare_planes, "buf", None)
-    if buf is None or buf.shape != shape:
-        buf = _spare_planes.buf = np.empty(shape, np.uint8)
-    return buf
 
 
 NO_JITTER = (1.0, 1.0, 1.0, 0.0)  # brightness, contrast and saturation factors, hue shift (OpenCV units)
