@@ -2,14 +2,26 @@
 # The mutation score of the critical modules with mutmut ([tool.mutmut] in pyproject.toml):
 #   bash scripts/mutmut.sh                      # every module listed there, against the whole suite
 #   bash scripts/mutmut.sh hodata/metrics.py -- tests/test_metrics.py
-# HODATA_MUTMUT_TIMEOUT_MULTIPLIER=N sets mutmut's timeout_multiplier (default 15; a mutant's CPU
-# limit is (its tests' time + 1 s) x N x 2). mutmut counts a timeout as killed; on crops.py it
-# classed as timeouts mutants whose tests pass alone in 3 s (docs/reliability.md), so read
-# timeouts before counting them, and raise N rather than lower it.
+#   HODATA_MUTMUT_SAMPLE=300 bash scripts/mutmut.sh -- tests/test_a.py ...   # a random sample
 # Modules (patterns as in only_mutate) narrow what is mutated; the test files after `--` narrow
 # what runs (per mutant mutmut runs only the tests that reached the mutated function). It works
 # in a scratch copy of the committed files (.mutmut/, its mutants/ inside), never in the
 # checkout, and resumes where it stopped. The whole list takes hours on 2 cores.
+#
+# HODATA_MUTMUT_SAMPLE=N runs N mutants drawn uniformly (random.Random(HODATA_MUTMUT_SEED, 0))
+# from every mutant of the modules, after mutmut has generated them and mapped the tests, and
+# prints the outcomes of those N only: an estimate of the whole list's score in a fraction of
+# its time (the sample's names are kept in $work/sample.txt).
+#
+# Timeouts. mutmut forks each mutant's test run from a process that has already run tests, and
+# the OpenMP runtime torch uses is not fork-safe: a child whose parent had started OpenMP's
+# threads blocks for ever in its first parallel matrix product (seen with py-spy: libgomp, in
+# device_crops.warp), and mutmut then classes the mutant a timeout, which it counts as killed.
+# So the run uses one OpenMP (and MKL, and OpenCV) thread: no pool, nothing to deadlock.
+# mutmut's time limit is (the tests' call time + timeout_constant) x timeout_multiplier (wall;
+# twice that in CPU), and the call time leaves out fixture setup, so a test whose fixture
+# converts a dataset needs a larger constant: HODATA_MUTMUT_TIMEOUT_CONSTANT (default 1 s) and
+# HODATA_MUTMUT_TIMEOUT_MULTIPLIER (default 15).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 HODATA_EXTRAS=test,train,report,mutation . scripts/venv.sh
@@ -29,12 +41,41 @@ if modules:
     text = re.sub(r"only_mutate = \[[^\]]*\]", "only_mutate = " + json.dumps(modules), text)
 if tests:
     text = text.replace("[tool.mutmut]\n", "[tool.mutmut]\npytest_add_cli_args_test_selection = " + json.dumps(tests) + "\n")
-multiplier = os.environ.get("HODATA_MUTMUT_TIMEOUT_MULTIPLIER")
-if multiplier:  # a mutant's CPU limit is (test time + 1 s) x this x 2; a timeout counts as killed
-    text = text.replace("[tool.mutmut]\n", f"[tool.mutmut]\ntimeout_multiplier = {float(multiplier)}\n")
+for env, key in (("HODATA_MUTMUT_TIMEOUT_MULTIPLIER", "timeout_multiplier"),
+                 ("HODATA_MUTMUT_TIMEOUT_CONSTANT", "timeout_constant")):
+    if os.environ.get(env):
+        text = text.replace("[tool.mutmut]\n", f"[tool.mutmut]\n{key} = {float(os.environ[env])}\n")
 open(path, "w").write(text)
 PY
 cd "$work"
-mutmut run --max-children "${HODATA_MUTMUT_CHILDREN:-2}" || true
-echo "[mutmut] outcome per mutant (mutmut results --all true):"
-mutmut results --all true | awk -F': ' '{print $NF}' | sort | uniq -c
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENCV_FOR_THREADS_NUM=1  # fork-safe: see the top
+children="${HODATA_MUTMUT_CHILDREN:-2}"
+if [ -z "${HODATA_MUTMUT_SAMPLE:-}" ]; then
+  mutmut run --max-children "$children" || true
+  echo "[mutmut] outcome per mutant (mutmut results --all true):"
+  mutmut results --all true | awk -F': ' '{print $NF}' | sort | uniq -c
+  exit 0
+fi
+if [ ! -s sample.txt ]; then
+  # mutmut has no "generate only": a filter that matches no mutant stops it right after it has
+  # generated the mutants and mapped the tests (both kept in mutants/), before any mutant runs.
+  mutmut run --max-children "$children" "hodata.__no_such_mutant__" > /dev/null 2>&1 || true
+  mutmut print-time-estimates | awk '{print $NF}' | sort > all_mutants.txt
+  python - all_mutants.txt "${HODATA_MUTMUT_SAMPLE}" "${HODATA_MUTMUT_SEED:-0}" > sample.txt <<'PY'
+import random, sys
+names = open(sys.argv[1]).read().split()
+print("\n".join(sorted(random.Random(int(sys.argv[3])).sample(names, min(int(sys.argv[2]), len(names))))))
+PY
+  echo "[mutmut] sampled $(wc -l < sample.txt) of $(wc -l < all_mutants.txt) mutants"
+fi
+mapfile -t sample < sample.txt
+mutmut run --max-children "$children" "${sample[@]}" || true
+echo "[mutmut] outcome per sampled mutant (of $(wc -l < all_mutants.txt)):"
+mutmut results --all true | python -c '
+import collections, sys
+sample = set(open("sample.txt").read().split())
+rows = [line.strip().rsplit(": ", 1) for line in sys.stdin if ": " in line]
+counts = collections.Counter(status for name, status in rows if name in sample)
+for status, n in counts.most_common():
+    print(f"{n:7d} {status}")
+print(f"{len(sample) - sum(counts.values()):7d} not reported")'

@@ -70,6 +70,24 @@ def test_color_jitter_is_brightness_contrast_saturation_then_hue_step_by_step():
             np.testing.assert_array_equal(color_jitter(img, (bf, cf, sf, shift)), cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB))
 
 
+def test_color_jitter_draws_span_the_documented_ranges():
+    """jitter_factors draws brightness, contrast and saturation factors uniformly in [1 - x, 1 + x]
+    and the hue shift in [-h, h] x 180 half-degrees, rounded: over 2,000 draws each range is
+    filled to within 2 % at both ends, with a mean within 4 standard errors of its centre (a draw
+    from [1 - x, 1] or a hue left unscaled fails; found by mutmut)."""
+    from hodata.crops import jitter_factors
+
+    jitter = (0.4, 0.3, 0.2, 0.1)
+    rng = np.random.default_rng(11)
+    draws = np.array([jitter_factors(jitter, rng) for _ in range(2000)])
+    for col, (lo, hi) in enumerate([(0.6, 1.4), (0.7, 1.3), (0.8, 1.2), (-18.0, 18.0)]):
+        d, width = draws[:, col], hi - lo
+        assert lo <= d.min() < lo + 0.02 * width and hi - 0.02 * width < d.max() <= hi, (col, d.min(), d.max())
+        assert abs(d.mean() - (lo + hi) / 2) < 4 * width / np.sqrt(12 * 2000), (col, d.mean())
+    np.testing.assert_array_equal(draws[:, 3], np.round(draws[:, 3]))     # whole half-degrees
+    assert jitter_factors((0.4, 0.3, 0.2, 0.0), rng)[3] == 0.0             # no hue jitter: no shift
+
+
 def test_color_jitter_changes_the_colours_and_nothing_else():
     from hodata.crops import process
 
