@@ -59,7 +59,12 @@ fi
 if [ ! -s sample.txt ]; then
   # mutmut has no "generate only": a filter that matches no mutant stops it right after it has
   # generated the mutants and mapped the tests (both kept in mutants/), before any mutant runs.
-  mutmut run --max-children "$children" "hodata.__no_such_mutant__" > /dev/null 2>&1 || true
+  mutmut run --max-children "$children" "hodata.__no_such_mutant__" > generate.log 2>&1 || true
+  if ! grep -q "nothing matches" generate.log; then
+    echo "[mutmut] generating the mutants or mapping the tests failed; see $work/generate.log" >&2
+    tail -n 30 generate.log >&2
+    exit 1
+  fi
   mutmut print-time-estimates | awk '{print $NF}' | sort > all_mutants.txt
   python - all_mutants.txt "${HODATA_MUTMUT_SAMPLE}" "${HODATA_MUTMUT_SEED:-0}" > sample.txt <<'PY'
 import random, sys
