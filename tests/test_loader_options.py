@@ -33,6 +33,25 @@ def test_crop_scale_sets_the_side_from_the_longer_box_side(scale):
     assert _side(LoaderConfig(dirs=[], crop_scale=scale, crop_size=128), None) == pytest.approx(scale * 80)
 
 
+def test_the_crop_is_centred_on_the_hand_box_and_without_one_on_the_image():
+    """Without augmentation the crop is the square of side crop_scale x the box's longer side
+    around the box's centre: the centre (140, 145) of BOX lands on the crop's centre S/2 and the
+    square's corner (140 - 88, 145 - 88) on 0. Without a 2D box (NaN) it is the centred square of
+    the image's short side: (320, 240) to S/2 and (80, 0) to 0. Worked by hand (found by mutmut:
+    a box centre taken as (x0 + x1) / 3 passed every test)."""
+    cfg = LoaderConfig(dirs=[], crop_scale=2.2, crop_size=128)
+    for box, centre, corner in ((BOX, (140.0, 145.0), (52.0, 57.0)),
+                                ((np.nan,) * 4, (320.0, 240.0), (80.0, 0.0))):
+        sample = _sample()
+        sample.arrays["hand_bbox"] = np.array(box)
+        A, R, K = crop_transform(sample, cfg, None)
+        np.testing.assert_allclose(A @ [*centre, 1.0], [64.0, 64.0], atol=1e-9)
+        np.testing.assert_allclose(A @ [*corner, 1.0], [0.0, 0.0], atol=1e-9)
+        np.testing.assert_array_equal(R, np.eye(3))
+        s = 128 / (176.0 if box is BOX else 480.0)
+        np.testing.assert_allclose(K, [[s * FX, 0, s * (320 - corner[0])], [0, s * FY, s * (240 - corner[1])], [0, 0, 1]])
+
+
 def test_scale_sigma_and_scale_clip_set_the_augmentation_scale():
     base = dict(dirs=[], crop_size=64, rotation=0.0, center_jitter=0.0)
     sides = [_side(LoaderConfig(**base, scale_sigma=0.0), np.random.default_rng(i)) for i in range(5)]
