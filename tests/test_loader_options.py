@@ -52,6 +52,27 @@ def test_the_crop_is_centred_on_the_hand_box_and_without_one_on_the_image():
         np.testing.assert_allclose(K, [[s * FX, 0, s * (320 - corner[0])], [0, s * FY, s * (240 - corner[1])], [0, 0, 1]])
 
 
+def test_rotation_turns_the_camera_about_its_axis_by_the_drawn_angle():
+    """The in-plane rotation is R = Rz(theta) = [[cos, -sin, 0], [sin, cos, 0], [0, 0, 1]] with
+    theta the third draw of the sample's generator (after the two centre-jitter draws and the
+    scale's normal), uniform in [-rotation, rotation]; a proper rotation, and a 3D point
+    projects through K_crop R onto the pixel the crop's A moves its image projection to
+    (mutmut: a matrix [[c, s], [s, c]] passed, since image and targets moved alike)."""
+    cfg = LoaderConfig(dirs=[], crop_size=64, rotation=1.0)
+    for seed in range(5):
+        A, R, K = crop_transform(_sample(), cfg, np.random.default_rng(seed))
+        replay = np.random.default_rng(seed)
+        replay.uniform(-cfg.center_jitter, cfg.center_jitter, 2), replay.normal(1.0, cfg.scale_sigma)
+        theta = replay.uniform(-1.0, 1.0)
+        np.testing.assert_allclose(R, [[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]],
+                                   atol=1e-12)
+        X = np.array([0.03, -0.02, 0.5])
+        K0 = np.array([[FX, 0, 320.0], [0, FY, 240.0], [0, 0, 1]])
+        u0 = K0 @ X
+        u1 = K @ (R @ X)
+        np.testing.assert_allclose(A @ [u0[0] / u0[2], u0[1] / u0[2], 1.0], u1[:2] / u1[2], atol=1e-9)
+
+
 def test_scale_sigma_and_scale_clip_set_the_augmentation_scale():
     base = dict(dirs=[], crop_size=64, rotation=0.0, center_jitter=0.0)
     sides = [_side(LoaderConfig(**base, scale_sigma=0.0), np.random.default_rng(i)) for i in range(5)]
