@@ -65,7 +65,7 @@ if [ ! -s sample.txt ]; then
     tail -n 30 generate.log >&2
     exit 1
   fi
-  mutmut print-time-estimates | awk '{print $NF}' | sort > all_mutants.txt
+  mutmut print-time-estimates | awk '$NF ~ /__mutmut_/ {print $NF}' | sort > all_mutants.txt
   python - all_mutants.txt "${HODATA_MUTMUT_SAMPLE}" "${HODATA_MUTMUT_SEED:-0}" > sample.txt <<'PY'
 import random, sys
 names = open(sys.argv[1]).read().split()
