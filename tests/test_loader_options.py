@@ -73,6 +73,29 @@ def test_rotation_turns_the_camera_about_its_axis_by_the_drawn_angle():
         np.testing.assert_allclose(A @ [u0[0] / u0[2], u0[1] / u0[2], 1.0], u1[:2] / u1[2], atol=1e-9)
 
 
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_2d_only_joints_are_moved_by_the_crop_and_mirrored_with_a_left_hand(side):
+    """A sample with 2D joints and no 3D ones (NaN) gets its 2D joints moved by the crop's affine
+    A, and for a left hand (flip_left) mirrored as the crop is: x -> S - 1 - x. Checked against
+    A applied by hand (mutmut: with 3D joints present the projection is used instead, so no test
+    reached this path's mirror; S - 2 there passed)."""
+    from hodata.crops import process
+
+    cfg = LoaderConfig(dirs=[], crop_size=64, rotation=0.7)  # a rotated crop: A is not diagonal
+    sample = _sample()
+    sample.side = side
+    j2 = np.random.default_rng(2).uniform([100, 120], [180, 170], (21, 2))
+    sample.arrays["joints2d"] = j2
+    sample.arrays["joints3d"] = np.full((21, 3), np.nan)
+    A, _, _ = crop_transform(sample, cfg, np.random.default_rng(3))  # the crop's first draws
+    assert abs(A[0, 1]) > 0.1 * abs(A[0, 0])
+    want = j2 @ A[:, :2].T + A[:, 2]
+    if side == "left":
+        want[:, 0] = 63 - want[:, 0]
+    out = process(sample, None, cfg, np.random.default_rng(3), np.random.default_rng(1))
+    np.testing.assert_allclose(out["joints2d"], want, atol=1e-4)
+
+
 def test_scale_sigma_and_scale_clip_set_the_augmentation_scale():
     base = dict(dirs=[], crop_size=64, rotation=0.0, center_jitter=0.0)
     sides = [_side(LoaderConfig(**base, scale_sigma=0.0), np.random.default_rng(i)) for i in range(5)]
