@@ -2,16 +2,10 @@
 # The mutation score of the critical modules with mutmut ([tool.mutmut] in pyproject.toml):
 #   bash scripts/mutmut.sh                      # every module listed there, against the whole suite
 #   bash scripts/mutmut.sh hodata/metrics.py -- tests/test_metrics.py
-#   HODATA_MUTMUT_SAMPLE=300 bash scripts/mutmut.sh -- tests/test_a.py ...   # a random sample
 # Modules (patterns as in only_mutate) narrow what is mutated; the test files after `--` narrow
 # what runs (per mutant mutmut runs only the tests that reached the mutated function). It works
 # in a scratch copy of the committed files (.mutmut/, its mutants/ inside), never in the
 # checkout, and resumes where it stopped. The whole list takes hours on 2 cores.
-#
-# HODATA_MUTMUT_SAMPLE=N runs N mutants drawn uniformly (random.Random(HODATA_MUTMUT_SEED, 0))
-# from every mutant of the modules, after mutmut has generated them and mapped the tests, and
-# prints the outcomes of those N only: an estimate of the whole list's score in a fraction of
-# its time (the sample's names are kept in $work/sample.txt).
 #
 # Timeouts. mutmut forks each mutant's test run from a process that has already run tests, and
 # the OpenMP runtime torch uses is not fork-safe: a child whose parent had started OpenMP's
@@ -50,37 +44,6 @@ PY
 cd "$work"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENCV_FOR_THREADS_NUM=1  # fork-safe: see the top
 children="${HODATA_MUTMUT_CHILDREN:-2}"
-if [ -z "${HODATA_MUTMUT_SAMPLE:-}" ]; then
-  mutmut run --max-children "$children" || true
-  echo "[mutmut] outcome per mutant (mutmut results --all true):"
-  mutmut results --all true | awk -F': ' '{print $NF}' | sort | uniq -c
-  exit 0
-fi
-if [ ! -s sample.txt ]; then
-  # mutmut has no "generate only": a filter that matches no mutant stops it right after it has
-  # generated the mutants and mapped the tests (both kept in mutants/), before any mutant runs.
-  mutmut run --max-children "$children" "hodata.__no_such_mutant__" > generate.log 2>&1 || true
-  if ! grep -q "nothing matches" generate.log; then
-    echo "[mutmut] generating the mutants or mapping the tests failed; see $work/generate.log" >&2
-    tail -n 30 generate.log >&2
-    exit 1
-  fi
-  mutmut print-time-estimates | awk '$NF ~ /__mutmut_/ {print $NF}' | sort > all_mutants.txt
-  python - all_mutants.txt "${HODATA_MUTMUT_SAMPLE}" "${HODATA_MUTMUT_SEED:-0}" > sample.txt <<'PY'
-import random, sys
-names = open(sys.argv[1]).read().split()
-print("\n".join(sorted(random.Random(int(sys.argv[3])).sample(names, min(int(sys.argv[2]), len(names))))))
-PY
-  echo "[mutmut] sampled $(wc -l < sample.txt) of $(wc -l < all_mutants.txt) mutants"
-fi
-mapfile -t sample < sample.txt
-mutmut run --max-children "$children" "${sample[@]}" || true
-echo "[mutmut] outcome per sampled mutant (of $(wc -l < all_mutants.txt)):"
-mutmut results --all true | python -c '
-import collections, sys
-sample = set(open("sample.txt").read().split())
-rows = [line.strip().rsplit(": ", 1) for line in sys.stdin if ": " in line]
-counts = collections.Counter(status for name, status in rows if name in sample)
-for status, n in counts.most_common():
-    print(f"{n:7d} {status}")
-print(f"{len(sample) - sum(counts.values()):7d} not reported")'
+mutmut run --max-children "$children" || true
+echo "[mutmut] outcome per mutant (mutmut results --all true):"
+mutmut results --all true | awk -F': ' '{print $NF}' | sort | uniq -c
