@@ -59,15 +59,16 @@ def test_rotation_turns_the_camera_about_its_axis_by_the_drawn_angle():
     projects through K_crop R onto the pixel the crop's A moves its image projection to
     (mutmut: a matrix [[c, s], [s, c]] passed, since image and targets moved alike)."""
     cfg = LoaderConfig(dirs=[], crop_size=64, rotation=1.0)
+    sample = _sample()
+    K0 = sample.arrays["intrinsics"]
     for seed in range(5):
-        A, R, K = crop_transform(_sample(), cfg, np.random.default_rng(seed))
+        A, R, K = crop_transform(sample, cfg, np.random.default_rng(seed))
         replay = np.random.default_rng(seed)
         replay.uniform(-cfg.center_jitter, cfg.center_jitter, 2), replay.normal(1.0, cfg.scale_sigma)
         theta = replay.uniform(-1.0, 1.0)
         np.testing.assert_allclose(R, [[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]],
                                    atol=1e-12)
         X = np.array([0.03, -0.02, 0.5])
-        K0 = np.array([[FX, 0, 320.0], [0, FY, 240.0], [0, 0, 1]])
         u0 = K0 @ X
         u1 = K @ (R @ X)
         np.testing.assert_allclose(A @ [u0[0] / u0[2], u0[1] / u0[2], 1.0], u1[:2] / u1[2], atol=1e-9)
