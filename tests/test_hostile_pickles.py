@@ -201,3 +201,81 @@ def test_check_dtype_refuses_what_is_not_a_dtype():
     for bad in ("f4", np.float32, 4, None):
         with pytest.raises(safe_pickle.UnsafePickleError, match=f"expected a numpy dtype, got {type(bad).__name__}$"):
             safe_pickle.check_dtype(bad)
+
+
+
+def _stub_pickle(state: bytes) -> bytes:
+    """A protocol-2 pickle of ``fakestub.Ch`` (a class of a stubbed module) with ``state`` (the
+    opcodes of one value) as its BUILD state: NEWOBJ of the class, then BUILD."""
+    return b"\x80\x02cfakestub\nCh\n)\x81" + state + b"b."
+
+
+def test_a_stubs_state_is_walked_like_any_other_value():
+    """A stubbed class's pickled state is plain data, held to the same rules: a pickle can make a
+    bare ``object()`` (builtins.object is allowed, for copyreg's protocol 0-1 path), and inside a
+    stub's state it is refused as it is anywhere else."""
+    plain = safe_pickle.loads(_stub_pickle(b"}X\x01\x00\x00\x00xK\x07s"), stub_modules=("fakestub",))
+    assert isinstance(plain, safe_pickle.Stub) and plain.state == {"x": 7}
+    assert (plain.module, plain.qualname) == ("fakestub", "Ch")
+    bare_object = b"cbuiltins\nobject\n)\x81"  # NEWOBJ: object.__new__(object)
+    with pytest.raises(safe_pickle.UnsafePickleError, match="holds a object, which is not plain data"):
+        safe_pickle.loads(_stub_pickle(b"}X\x01\x00\x00\x00x" + bare_object + b"s"), stub_modules=("fakestub",))
+    with pytest.raises(safe_pickle.UnsafePickleError, match="holds a object"):
+        safe_pickle.loads(b"\x80\x02]" + bare_object + b"a.")  # the same object outside a stub
+    loop = safe_pickle.Stub()
+    loop.state = [loop]
+    with pytest.raises(safe_pickle.UnsafePickleError, match="cycle"):
+        safe_pickle.check_plain(loop)
+    wide = safe_pickle.Stub([0] * 20)  # constructor arguments count as well
+    with pytest.raises(safe_pickle.UnsafePickleError, match="more than 10 objects"):
+        safe_pickle.check_plain(wide, max_expanded=10)
+
+
+def test_copyregs_reconstructor_rebuilds_stubs_only():
+    """copyreg._reconstructor(cls, base, state) is admitted for protocol 0-1 pickles of stubbed
+    classes, and only with base ``object``: any other class or base is refused by the loader
+    itself, before the walk of the result."""
+    ok = safe_pickle.loads(b"ccopyreg\n_reconstructor\n(cfakestub\nCh\ncbuiltins\nobject\nNtR.",
+                           stub_modules=("fakestub",))
+    assert isinstance(ok, safe_pickle.Stub)
+    for cls, base, name in ((b"cbuiltins\nobject\n", b"cbuiltins\nobject\n", "object"),
+                            (b"cfakestub\nCh\n", b"cbuiltins\nset\n", "Ch")):
+        with pytest.raises(safe_pickle.UnsafePickleError, match=f"_reconstructor of '{name}' is not allowed"):
+            safe_pickle.loads(b"ccopyreg\n_reconstructor\n(" + cls + base + b"NtR.", stub_modules=("fakestub",))
+
+
+def test_files_are_read_without_tensors_unless_asked(tmp_path):
+    """``load`` (a file) admits torch's tensor globals only with torch_tensors=True, as ``loads``
+    does: a HO-3D or ObMan meta file must not reach the tensor path."""
+    from hodata.synthetic import torch_pickle
+
+    path = tmp_path / "general_info.pkl"
+    path.write_bytes(torch_pickle.dumps({"x": torch_pickle.Tensor(np.arange(6, dtype=np.float32))}))
+    with pytest.raises(safe_pickle.UnsafePickleError, match=r"refused to load torch\._utils\._rebuild_tensor_v2"):
+        safe_pickle.load(path)
+    np.testing.assert_array_equal(safe_pickle.load(path, torch_tensors=True)["x"], np.arange(6, dtype=np.float32))
+
+
+def test_a_storage_blob_names_torchs_storage_types_only(tmp_path):
+    from hodata.synthetic import torch_pickle
+
+    raw = torch_pickle.dumps({"x": torch_pickle.Tensor(np.arange(6, dtype=np.float32))})
+    assert raw.count(b"ctorch\nFloatStorage\n") == 1
+    for module, name in ((b"evilx", b"FloatStorage"), (b"torch", b"FloatStoragf")):  # same lengths
+        forged = raw.replace(b"ctorch\nFloatStorage\n", b"c" + module + b"\n" + name + b"\n")
+        with pytest.raises(safe_pickle.UnsafePickleError,
+                           match=f"refused to load {module.decode()}.{name.decode()} inside a tensor's storage"):
+            safe_pickle.loads(forged, torch_tensors=True)
+
+
+def test_refusals_name_the_file_once(tmp_path):
+    """A refusal raised deep inside (a numpy dtype factory knows no file) names the file it came
+    from, not a placeholder, and only once."""
+    path = tmp_path / "meta.pkl"
+    path.write_bytes(pickle.dumps({"v": np.zeros(2, "V8")}, protocol=2))
+    with pytest.raises(safe_pickle.UnsafePickleError) as e:
+        safe_pickle.load(path)
+    assert str(e.value).startswith(f"{path}: numpy dtype '|V8' (kind 'V') is not plain data"), str(e.value)
+    with pytest.raises(safe_pickle.UnsafePickleError) as e:
+        safe_pickle.loads(path.read_bytes())
+    assert str(e.value).startswith("pickle: numpy dtype '|V8'"), str(e.value)
