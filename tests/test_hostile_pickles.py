@@ -279,3 +279,9 @@ def test_refusals_name_the_file_once(tmp_path):
     with pytest.raises(safe_pickle.UnsafePickleError) as e:
         safe_pickle.loads(path.read_bytes())
     assert str(e.value).startswith("pickle: numpy dtype '|V8'"), str(e.value)
+
+
+def test_a_persistent_id_is_refused():
+    """Persistent ids are how a pickle asks its loader for outside objects; plain data has none."""
+    with pytest.raises(safe_pickle.UnsafePickleError, match="pickle: refused a persistent id"):
+        safe_pickle.loads(b"\x80\x02X\x01\x00\x00\x00aQ.")  # BINPERSID of the string 'a'
