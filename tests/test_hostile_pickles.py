@@ -285,3 +285,30 @@ def test_a_persistent_id_is_refused():
     """Persistent ids are how a pickle asks its loader for outside objects; plain data has none."""
     with pytest.raises(safe_pickle.UnsafePickleError, match="pickle: refused a persistent id"):
         safe_pickle.loads(b"\x80\x02X\x01\x00\x00\x00aQ.")  # BINPERSID of the string 'a'
+
+
+def _tensor_pickle_of_blob(blob: bytes) -> bytes:
+    """A pickle whose one value is torch.storage._load_from_bytes(blob)."""
+    import struct
+
+    return (b"\x80\x02ctorch.storage\n_load_from_bytes\n(B" + struct.pack("<I", len(blob)) + blob + b"tR.")
+
+
+def test_a_storage_blobs_parts_are_refused_naming_the_file():
+    """Inside a tensor's storage blob the same rules hold, and a refusal there names the file: a
+    forbidden global in the blob's first pickle, and a storage id whose type is not a storage
+    type (a string) while its element count is in range."""
+    import pickle as std_pickle
+
+    from hodata.synthetic import torch_pickle
+
+    hostile = b"\x80\x02cos\nsystem\n."  # a first pickle naming os.system
+    with pytest.raises(safe_pickle.UnsafePickleError, match=r"^meta\.pkl: refused to load os\.system"):
+        safe_pickle.loads(_tensor_pickle_of_blob(hostile), source="meta.pkl", torch_tensors=True)
+    head = b"".join(std_pickle.dumps(x, protocol=2) for x in (torch_pickle.MAGIC, torch_pickle.PROTOCOL,
+                                                               torch_pickle.SYS_INFO))
+    pid = (b"(X\x07\x00\x00\x00storageX\x0c\x00\x00\x00FloatStorageX\x01\x00\x00\x000X\x03\x00\x00\x00cpu"
+           b"J\x02\x00\x00\x00Nt")  # ("storage", "FloatStorage", "0", "cpu", 2, None): the type a string
+    blob = head + b"\x80\x02" + pid + b"Q." + std_pickle.dumps(["0"], protocol=2) + (2).to_bytes(8, "little") + bytes(8)
+    with pytest.raises(safe_pickle.UnsafePickleError, match="is not a plain storage"):
+        safe_pickle.loads(_tensor_pickle_of_blob(blob), torch_tensors=True)
