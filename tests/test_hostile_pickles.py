@@ -312,3 +312,16 @@ def test_a_storage_blobs_parts_are_refused_naming_the_file():
     blob = head + b"\x80\x02" + pid + b"Q." + std_pickle.dumps(["0"], protocol=2) + (2).to_bytes(8, "little") + bytes(8)
     with pytest.raises(safe_pickle.UnsafePickleError, match="is not a plain storage"):
         safe_pickle.loads(_tensor_pickle_of_blob(blob), torch_tensors=True)
+
+
+def test_numpys_reconstruct_is_admitted_for_ndarray_placeholders_only():
+    """numpy.core.multiarray._reconstruct(cls, shape, typecode) with ``numpy.ndarray`` and the
+    empty placeholder shape is how every ndarray pickle starts; another class, or a shape that
+    would allocate memory the pickle holds no bytes for, is refused naming what was asked."""
+    rec = b"\x80\x02cnumpy.core.multiarray\n_reconstruct\n("
+    for cls, shape, words in ((b"cbuiltins\nset\n", b"K\x00\x85", "numpy _reconstruct of 'set' is not allowed"),
+                              (b"cnumpy\nndarray\n", b"J\x00\xe1\xf5\x05\x85",
+                               r"numpy _reconstruct with shape \(100000000,\): only the empty placeholder")):
+        with pytest.raises(safe_pickle.UnsafePickleError, match=words):
+            safe_pickle.loads(rec + cls + shape + b"C\x01btR.")
+    assert safe_pickle.loads(rec + b"cnumpy\nndarray\nK\x00\x85C\x01btR.").shape == (0,)

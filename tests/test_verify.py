@@ -167,3 +167,17 @@ def test_verify_reports_duplicate_missing_and_unplanned_keys(out, tmp_path):
     k2[5] = k2[4]
     pq.write_table(t.set_column(t.column_names.index("key"), "key", pa.array(k2)), d2 / "index.parquet")
     assert "1 duplicate keys" in _verify_problems(d2)[1]
+
+
+def test_a_shard_that_cannot_be_checked_is_a_problem_not_a_traceback(out):
+    """check_shard (each worker's unit of work) reports what went wrong as a problem of that shard
+    and goes on: here a shard entry without its checksum, as a hand-edited manifest could have."""
+    import json
+
+    from hodata.verify import check_shard
+
+    sh = dict(json.loads((out / "manifest.json").read_text())["shards"][0])
+    del sh["sha256"]
+    got = check_shard(out, sh, [], (), decode_images=False)
+    assert got["problems"] == [f"{sh['name']}: could not be checked (KeyError: 'sha256')"]
+    assert (got["samples"], got["fields"]) == (0, None)
