@@ -178,6 +178,12 @@ def test_a_state_for_other_outputs_is_refused(out160):
         make_loader(_cfg(out160, num_workers=0, sampling="replacement", resume_state=state))
     with pytest.raises(UsageError, match="holds no batch"):
         make_loader(_cfg(out160, num_workers=0, batch_size=200))
+    with pytest.raises(UsageError, match="resume state of seed 3 for a loader of seed 4"):
+        make_loader(_cfg(out160, num_workers=0, seed=4, resume_state=state))
+    replacement = make_loader(_cfg(out160, num_workers=0, sampling="replacement")).state_dict()
+    with pytest.raises(UsageError, match="seed 3 for a loader of seed 5"):
+        make_loader(_cfg(out160, num_workers=0, sampling="replacement", seed=5, resume_state=replacement))
+    make_loader(_cfg(out160, num_workers=0, sampling="replacement", resume_state=replacement))  # its own seed
 
 
 def test_an_output_repeated_three_times_comes_three_times_a_pass(out160):

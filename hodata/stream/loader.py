@@ -73,6 +73,11 @@ class StreamLoader:
         state = cfg.resume_state
         if state is not None and state.get("sampling", cfg.sampling) != cfg.sampling:
             raise UsageError(f"resume state of {state.get('sampling')} sampling for a loader of {cfg.sampling} sampling")
+        if state is not None and "seed" in state and int(state["seed"]) != cfg.seed:
+            # another seed is another order of the pass: the place saved in the first would skip
+            # or repeat samples in the second
+            raise UsageError(f"resume state of seed {state['seed']} for a loader of seed {cfg.seed}: resume with the "
+                             "same seed")
         start = None
         if cfg.sampling == "epoch":
             self.dataset = TrainStream(self.outputs, cfg, self.rank, self.world)
