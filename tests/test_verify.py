@@ -124,6 +124,11 @@ def test_verify_covers_objects_manifest_shardindex_index_and_stray_files(out, tm
     t = pq.read_table(d / "index.parquet")
     pq.write_table(t.drop_columns(["hand_obj_dist_mm"]), d / "index.parquet")
     assert "columns missing: hand_obj_dist_mm" in _verify_problems(d)[1]
+    # a DexYCB sample's own identity columns (subject, sequence, serial, frame) are promised too
+    d = fresh("id_cols")
+    t = pq.read_table(d / "index.parquet")
+    pq.write_table(t.drop_columns(["serial", "subject"]), d / "index.parquet")
+    assert "columns missing: serial, subject" in _verify_problems(d)[1]
     d = fresh("meta_json")  # a malformed meta.json member (a list): reported per sample, no traceback
     import tarfile
 
