@@ -144,6 +144,21 @@ def test_a_bucket_prefix_with_other_data_or_another_conversion_is_refused(s3, de
     assert "AWS_SECRET" not in p.stderr and "AWS_ACCESS" not in p.stderr  # credentials never printed
 
 
+def test_a_hodata_output_copied_into_a_prefix_without_its_plan_is_replaced_not_refused(s3, dex_tree, tmp_path):
+    """A finished output copied into a bucket without its _plan folder (as a sync of the public
+    files leaves it) is still recognised as a hodata output by its manifest: --overwrite
+    replaces it, where a prefix of other data is refused."""
+    _convert(dex_tree, "s3://bucket/copied", staging=tmp_path / "a")
+    s3.rm("bucket/copied/_plan", recursive=True)
+    s3.invalidate_cache()
+    assert not s3.exists("bucket/copied/_plan") and s3.exists("bucket/copied/manifest.json")
+    _convert(dex_tree, "s3://bucket/copied", "--shard-size", "30", "--overwrite", staging=tmp_path / "b")
+    s3.invalidate_cache()
+    assert json.loads(s3.cat_file("bucket/copied/manifest.json"))["shard_size"] == 30
+    shards = sorted(p.rsplit("/", 1)[1] for p in s3.ls("bucket/copied") if p.endswith(".tar"))
+    assert shards == [f"dexycb-s0-val-{i:06d}.tar" for i in range(6)]  # 160 samples in 30s: the old 8 of 20 gone
+
+
 def test_a_destination_that_cannot_be_written_is_named_before_any_work(s3, dex_tree, tmp_path):
     staging = tmp_path / "staging"
     p = _convert(dex_tree, "s3://nosuchbucket/x", check=2, staging=staging)

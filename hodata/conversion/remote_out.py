@@ -44,14 +44,13 @@ def prepare(url: str, fp: dict, resume: bool) -> None:
     remote.check_writable(url)  # before any work: a missing bucket is one line now, not tracebacks later
     names = [n for n in remote.listing(url) if n != remote.PROBE_NAME]
     plan_url = remote.join(remote.join(url, PLAN_DIR), PLAN_META)
-    old = None
+    old = manifest = None
     if PLAN_DIR in names:
         try:
             old = json.loads(remote.read_bytes(plan_url))
         except FileNotFoundError:
             old = None
     if old is None and names:
-        manifest = None
         if MANIFEST in names:
             try:
                 manifest = json.loads(remote.read_bytes(remote.join(url, MANIFEST)))
@@ -68,7 +67,10 @@ def prepare(url: str, fp: dict, resume: bool) -> None:
             raise UsageError(f"--out {url}: holds a different conversion ({'; '.join(diff[:4])}); "
                              "use another --out, the same options, or --overwrite")
     if not resume and (old is not None or names):
-        clear(url, (old or {}).get("fingerprint", {}).get("name"))
+        # the shards' name from the plan, or, for an output without its plan (copied there), from
+        # its manifest: as the local side does
+        name = (old or {}).get("fingerprint", {}).get("name") or (manifest or {}).get("name")
+        clear(url, name if isinstance(name, str) else None)
 
 
 def clear(url: str, name: str | None) -> None:
