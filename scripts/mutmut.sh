@@ -90,3 +90,7 @@ counts = collections.Counter(status for name, status in rows if name in sample)
 for status, n in counts.most_common():
     print(f"{n:7d} {status}")
 print(f"{len(sample) - sum(counts.values()):7d} not reported")'
+# mutmut loses the calls tests make in child processes: scripts/mutmut_children.py runs the
+# sample's "no tests" and survivors again against the tests that reach them there.
+mutmut results --all true > results.txt
+python scripts/mutmut_children.py results.txt "${HODATA_MUTMUT_UNTRACKED_TIMEOUT:-900}" "${tests[@]}"
