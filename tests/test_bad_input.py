@@ -187,6 +187,8 @@ def test_strict_also_stops_at_plan_rejects(dex_copy, tmp_path):
     p = run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out",
                    tmp_path / "out", "--strict", "--no-progress", check=1)
     assert "--strict" in p.stderr and "meta.yml" in p.stderr and "Traceback" not in p.stderr
+    # the stop names the skipped sequence (a sequence reject has no sample key), then its reason
+    assert f"hodata: stopped (--strict) at the first bad sample: {SEQ}: " in p.stderr, p.stderr
 
 
 def test_a_huge_num_frames_is_a_sequence_reject(dex_copy, tmp_path):
