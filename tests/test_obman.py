@@ -149,6 +149,9 @@ def test_category_filter(tree, tmp_path):
     stages = {s["stage"]: s for s in m["filters"]}
     assert stages["enumerated"]["count"] == len(tree.ids["train"])
     assert stages["categories"]["count"] == len(index) < len(tree.ids["train"])
+    # the stage is described for the report and card: its rule and ShapeNet's synsets of the two
+    assert "class_id" in stages["categories"]["definition"]
+    assert sorted(stages["categories"]["params"]["synsets"]) == ["02876657", "03797390"]
     assert len(np.load(out / "objects.npz")["ids"]) == 2  # the knife model was never loaded
     p = _convert(tree, "train", tmp_path / "x", "--categories", "chair", check=2)
     assert "chair" in one_line_error(p)
