@@ -28,15 +28,18 @@ CHILD_TESTS = {  # module prefix -> test files that run its code in child proces
     "hodata.sources.fhb": ["test_fhb"],
     "hodata.sources.oakink": ["test_oakink"],
     "hodata.sources": ["test_source_contract", "test_bad_input"],
-    "hodata.protocols.dexycb_hpe": ["test_eval"],
+    "hodata.protocols.dexycb_hpe": ["test_eval", "test_model_exchange"],  # the latter writes the result file
     "hodata.protocols.ho3d_challenge": ["test_eval"],
     "hodata.protocols.oakink_hmr": ["test_oakink"],
     "hodata.conversion.remote_out": ["test_s3", "test_remote"],
     "hodata.conversion.reencode": ["test_fhb", "test_writer"],
+    "hodata.conversion.run": ["test_writer", "test_dexycb_convert", "test_bad_input", "test_s3"],
     "hodata.conversion": ["test_writer", "test_dexycb_convert", "test_bad_input"],
     "hodata.verify": ["test_verify"],
     "hodata.tario": ["test_tario", "test_writer"],
     "hodata.stream": ["test_stream", "test_epochs"],
+    "hodata.crops": ["test_stream", "test_loader_options"],
+    "hodata.safe_pickle": ["test_hostile_pickles", "test_ho3d", "test_obman"],
 }
 
 sample = set(open("sample.txt").read().split())
