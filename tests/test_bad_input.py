@@ -322,3 +322,22 @@ def test_a_root_one_level_too_high_or_too_low_names_the_folder_that_looks_right(
     p = run_hodata("convert", "--dataset", "ho3d", "--root", g.root, "--split", "train", "--out", tmp_path / "o",
                    check=2)
     assert "not an HO-3D tree" in one_line_error(p) and "looks like one" not in one_line_error(p)
+
+
+def test_a_seg_of_the_wrong_size_is_a_reject_when_seg_is_asked_for(dex_copy, tmp_path):
+    """--with seg: a labels file whose seg is not 480x640 rejects that frame, naming the file;
+    without --with seg the same frame converts (its seg is not read)."""
+    path = _cam(dex_copy, SERIALS[7]) / "labels_000000.npz"
+    z = dict(np.load(path))
+    z["seg"] = z["seg"][:240]
+    path.unlink()
+    np.savez_compressed(path, **z)
+    out = tmp_path / "out"
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out", out,
+               "--with", "seg", "--workers", "1", "--no-progress", check=0)
+    rejects = [json.loads(line) for line in (out / "rejects.jsonl").read_text().splitlines()]
+    assert [(r["serial"], r["reason"]) for r in rejects] == [(SERIALS[7], f"{path}: seg missing or not 480x640")]
+    plain = tmp_path / "plain"
+    run_hodata("convert", "--dataset", "dexycb", "--root", dex_copy, "--split", "s0-val", "--out", plain,
+               "--workers", "1", "--no-progress", check=0)
+    assert (plain / "rejects.jsonl").read_text() == ""
