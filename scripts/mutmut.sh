@@ -11,7 +11,10 @@
 # HODATA_MUTMUT_SAMPLE=N runs N mutants drawn uniformly (random.Random(HODATA_MUTMUT_SEED, 0))
 # from every mutant of the modules, once mutmut has generated them and mapped the tests, and
 # prints the outcomes of those N only: an estimate of a long list's score (the names are kept
-# in $work/sample.txt; a rerun in the same folder runs the same sample).
+# in $work/sample.txt; a rerun in the same folder runs the same sample). It then runs the
+# sample's "no tests" and survivors again against the tests that reach their code in child
+# processes, which mutmut does not see (scripts/mutmut_children.py; per mutant at most
+# HODATA_MUTMUT_UNTRACKED_TIMEOUT seconds, default 900).
 #
 # Timeouts. mutmut forks each mutant's test run from a process that has already run tests, and
 # the OpenMP runtime torch uses is not fork-safe: a child whose parent had started OpenMP's
