@@ -256,7 +256,7 @@ def test_files_are_read_without_tensors_unless_asked(tmp_path):
     np.testing.assert_array_equal(safe_pickle.load(path, torch_tensors=True)["x"], np.arange(6, dtype=np.float32))
 
 
-def test_a_storage_blob_names_torchs_storage_types_only(tmp_path):
+def test_a_storage_blob_names_torchs_storage_types_only():
     from hodata.synthetic import torch_pickle
 
     raw = torch_pickle.dumps({"x": torch_pickle.Tensor(np.arange(6, dtype=np.float32))})
@@ -298,18 +298,17 @@ def test_a_storage_blobs_parts_are_refused_naming_the_file():
     """Inside a tensor's storage blob the same rules hold, and a refusal there names the file: a
     forbidden global in the blob's first pickle, and a storage id whose type is not a storage
     type (a string) while its element count is in range."""
-    import pickle as std_pickle
-
     from hodata.synthetic import torch_pickle
 
     hostile = b"\x80\x02cos\nsystem\n."  # a first pickle naming os.system
     with pytest.raises(safe_pickle.UnsafePickleError, match=r"^meta\.pkl: refused to load os\.system"):
         safe_pickle.loads(_tensor_pickle_of_blob(hostile), source="meta.pkl", torch_tensors=True)
-    head = b"".join(std_pickle.dumps(x, protocol=2) for x in (torch_pickle.MAGIC, torch_pickle.PROTOCOL,
-                                                               torch_pickle.SYS_INFO))
-    pid = (b"(X\x07\x00\x00\x00storageX\x0c\x00\x00\x00FloatStorageX\x01\x00\x00\x000X\x03\x00\x00\x00cpu"
-           b"J\x02\x00\x00\x00Nt")  # ("storage", "FloatStorage", "0", "cpu", 2, None): the type a string
-    blob = head + b"\x80\x02" + pid + b"Q." + std_pickle.dumps(["0"], protocol=2) + (2).to_bytes(8, "little") + bytes(8)
+    # the generator's blob of a real storage, its type global turned into the string "FloatStorage"
+    real = torch_pickle._storage_blob(np.arange(2, dtype=np.float32))
+    blob = real.replace(b"ctorch\nFloatStorage\n", torch_pickle._str("FloatStorage"))
+    assert blob != real
+    with pytest.raises(safe_pickle.UnsafePickleError, match="holds a _TorchStorage"):  # the real one reads
+        safe_pickle.loads(_tensor_pickle_of_blob(real), torch_tensors=True)           # (a bare storage: no value)
     with pytest.raises(safe_pickle.UnsafePickleError, match="is not a plain storage"):
         safe_pickle.loads(_tensor_pickle_of_blob(blob), torch_tensors=True)
 
