@@ -84,16 +84,7 @@ PY
 fi
 mapfile -t sample < sample.txt
 mutmut run --max-children "$children" "${sample[@]}" || true
-echo "[mutmut] outcome per sampled mutant (of $(wc -l < all_mutants.txt)):"
-mutmut results --all true | python -c '
-import collections, sys
-sample = set(open("sample.txt").read().split())
-rows = [line.strip().rsplit(": ", 1) for line in sys.stdin if ": " in line]
-counts = collections.Counter(status for name, status in rows if name in sample)
-for status, n in counts.most_common():
-    print(f"{n:7d} {status}")
-print(f"{len(sample) - sum(counts.values()):7d} not reported")'
-# mutmut loses the calls tests make in child processes: scripts/mutmut_children.py runs the
-# sample's "no tests" and survivors again against the tests that reach them there.
+# mutmut's outcomes for the sample, then its "no tests" and survivors run again against the
+# tests that reach them in child processes, whose calls mutmut does not see
 mutmut results --all true > results.txt
 python scripts/mutmut_children.py results.txt "${HODATA_MUTMUT_UNTRACKED_TIMEOUT:-900}" "${tests[@]}"

@@ -8,7 +8,8 @@ mutated tree) against the test files that drive that code through child processe
 below; only files of the selection given; a module in no row gets the whole selection), two at
 a time (HODATA_MUTMUT_CHILDREN).
 
-Run by scripts/mutmut.sh in the mutmut folder, after `mutmut run`:
+It first prints mutmut's own outcomes for the sample. Run by scripts/mutmut.sh in the mutmut
+folder, after `mutmut run`:
     python scripts/mutmut_children.py RESULTS TIMEOUT [TEST FILES AND --OPTIONS]
 RESULTS is the output of `mutmut results --all true`. Outcomes are appended to
 untracked.txt, and a rerun resumes.
@@ -44,6 +45,11 @@ CHILD_TESTS = {  # module prefix -> test files that run its code in child proces
 
 sample = set(open("sample.txt").read().split())
 rows = [line.strip().rsplit(": ", 1) for line in open(results) if ": " in line]
+counts = collections.Counter(status for name, status in rows if name in sample)
+print(f"[mutmut] outcome per sampled mutant (of {len(rows)}):")
+for status, n in counts.most_common():
+    print(f"{n:7d} {status}")
+print(f"{len(sample) - sum(counts.values()):7d} not reported", flush=True)
 untracked = sorted(name for name, status in rows if name in sample and status in ("no tests", "survived"))
 deselect = [a for a in selection if a.startswith("--")]
 files = [a for a in selection if not a.startswith("--")]
