@@ -34,6 +34,11 @@ def _hodata_manifest(out: Path) -> dict | None:
     return m if m.get("tool") == "hodata" else None
 
 
+def shard_file_pattern(name: str) -> re.Pattern:
+    """The names of the shards and shard stats files a conversion called ``name`` writes."""
+    return re.compile(rf"^{re.escape(name)}-\d{{6}}(\.tar|_stats\.json)$")
+
+
 def _own_shard_names(out: Path) -> set[str]:
     """Shard and stats names of the conversion recorded in ``out`` (its plan's fingerprint name)."""
     try:
@@ -42,7 +47,7 @@ def _own_shard_names(out: Path) -> set[str]:
         name = (_hodata_manifest(out) or {}).get("name")
         if not isinstance(name, str):
             return set()
-    pat = re.compile(rf"^{re.escape(name)}-\d{{6}}(\.tar|_stats\.json)$")
+    pat = shard_file_pattern(name)
     return {p.name for p in out.iterdir() if pat.match(p.name)}
 
 

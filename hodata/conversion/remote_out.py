@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 from pathlib import Path
 
 from hodata import remote
+from hodata.conversion.ownership import shard_file_pattern
 from hodata.errors import UsageError
 from hodata.output import (CARD, CROISSANT, FIXED_FILES, MANIFEST, OBJECTS, OBJECTS_INFO, PLAN_DIR, PLAN_META,
                            stats_name)
@@ -76,7 +76,7 @@ def prepare(url: str, fp: dict, resume: bool) -> None:
 def clear(url: str, name: str | None) -> None:
     """Remove what a hodata conversion wrote under ``url`` (its named shards and stats, the plan,
     the fixed files) — nothing else."""
-    pat = re.compile(rf"^{re.escape(name)}-\d{{6}}(\.tar|_stats\.json)$") if name else None
+    pat = shard_file_pattern(name) if name else None
     for n in remote.listing(url):
         if (pat and pat.match(n)) or n in FINAL_FILES:
             remote.remove(remote.join(url, n))
