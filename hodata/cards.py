@@ -125,11 +125,12 @@ def fill_card(out_dir, template=None, dest=None) -> Path:
     if url and not dest:  # a remote output: written here, then uploaded beside the shards
         import tempfile
 
-        folder = Path(tempfile.mkdtemp(prefix="hodata-card-"))
-        (folder / CARD).write_text(filled)
-        croissant.write(url, folder / CROISSANT)
-        for name in (CARD, CROISSANT):
-            remote.upload(folder / name, remote.join(url, name))
+        with tempfile.TemporaryDirectory(prefix="hodata-card-") as tmp:
+            folder = Path(tmp)
+            (folder / CARD).write_text(filled)
+            croissant.write(url, folder / CROISSANT)
+            for name in (CARD, CROISSANT):
+                remote.upload(folder / name, remote.join(url, name))
         return remote.join(url, CARD)
     dest = Path(dest) if dest else Path(out_dir) / CARD
     dest.write_text(filled)

@@ -78,6 +78,26 @@ def cache_dir(kind: str) -> Path | None:
     return Path(base or Path.home() / ".cache" / "hodata") / kind
 
 
+def private_temp_dir(prefix: str) -> Path:
+    """A new folder under the system's temporary directory, removed when this process exits
+    normally (or on an uncaught exception), for files fetched or written for this run alone —
+    so commands on remote outputs leave nothing behind in /tmp. A forked child (a loader
+    worker) shares the folder and never removes it: only the process that made it does."""
+    import atexit
+    import shutil
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix=prefix))
+    owner = os.getpid()
+
+    def remove():
+        if os.getpid() == owner:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    atexit.register(remove)
+    return folder
+
+
 # --- temporary files of atomic writes ------------------------------------------------
 # ".<final name>.tmp-<host>-<pid>": the host and process that own it are in the name, so runs
 # writing into one folder at the same time (a job array's partitions, on one machine or on many

@@ -221,12 +221,11 @@ class Output:
         if not self.is_remote:
             return self.dir / name
         if name not in self._files:
-            import tempfile
-
             from hodata import remote
+            from hodata.files import private_temp_dir
 
             if self._folder is None:
-                self._folder = Path(tempfile.mkdtemp(prefix="hodata-remote-"))
+                self._folder = private_temp_dir("hodata-remote-")
             dest = self._folder / name
             try:
                 remote.download(remote.join(self.dir, name), dest)

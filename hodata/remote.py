@@ -195,9 +195,9 @@ class ShardCache:
         if directory is None:
             directory = cache_dir("shards")
             if directory is None:  # HODATA_CACHE=off: a private folder of this process
-                import tempfile
+                from hodata.files import private_temp_dir
 
-                directory = tempfile.mkdtemp(prefix="hodata-shards-")
+                directory = private_temp_dir("hodata-shards-")
         self.dir = Path(directory)
         self.max_bytes = int(max_bytes if max_bytes is not None else os.environ.get("HODATA_CACHE_BYTES",
                                                                                      DEFAULT_CACHE_BYTES))

@@ -230,16 +230,21 @@ def _shardindex_problems(out: Path, manifest: dict) -> list[str]:
 
 def _mirror(url: str) -> Path:
     """A local folder with the small files of the remote output ``url`` (shards are streamed)."""
+    import shutil
     import tempfile
 
     from hodata import remote
 
     folder = Path(tempfile.mkdtemp(prefix="hodata-verify-"))
-    for name in (MANIFEST, INDEX, REJECTS, SHARDINDEX, OBJECTS, OBJECTS_INFO):
-        try:
-            remote.download(remote.join(url, name), folder / name)
-        except FileNotFoundError:
-            pass
+    try:
+        for name in (MANIFEST, INDEX, REJECTS, SHARDINDEX, OBJECTS, OBJECTS_INFO):
+            try:
+                remote.download(remote.join(url, name), folder / name)
+            except FileNotFoundError:
+                pass
+    except BaseException:  # an unreachable server: the error goes on, the folder does not stay behind
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
     return folder
 
 
