@@ -153,7 +153,7 @@ def main(argv=None) -> int:
             if name == "model" and hasattr(net, "gate_hand"):
                 # what each message does in the trained network: its gate set to 0 at test time
                 for off, gate in (("hand_to_object_off", net.gate_hand), ("object_to_hand_off", net.gate_obj)):
-                    kept = float(gate)
+                    kept = float(gate.detach())
                     with torch.no_grad():
                         gate.fill_(0.0)
                     for split in ("seen", "unseen"):

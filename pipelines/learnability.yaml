@@ -11,8 +11,10 @@
 #   drop of the rate by 10x for its last stage, early: measured without exchange, seed 0, 400
 #   steps, held-out seen categories: 1e-4 throughout 51.4 mm (at 300 steps), 1e-3 -> 1e-4 46.0 mm,
 #   3e-4 -> 3e-5 42.9 mm;
-# * 600 steps: one run takes about 14 minutes on the 2 cores (400 steps reached 0.53x the mean
-#   predictor's hand error, 600 steps 0.48x, the mean of 3 seeds: the 0.5x target; model/README.md).
+# * 600 steps: one run takes about 14 minutes on the 2 cores (on the generator before 2026-12-25,
+#   400 steps reached 0.53x the mean predictor's hand error, 600 steps 0.48x, the mean of 3 seeds:
+#   the 0.5x target; on the current one, whose hands grasp their objects, 600 steps reach 0.42x
+#   on seen and 0.38x on unseen categories, 5 seeds; model/README.md).
 name: learnability
 out: runs/learnability
 seed: 0

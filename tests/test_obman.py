@@ -71,6 +71,51 @@ def test_order_ids_and_hand_in_opencv(tree, train_out):
         assert f["rgb.jpg"] == (tree.root / "train" / "rgb" / f"{sid}.jpg").read_bytes()
 
 
+def _palm_towards_object(joints, object_vertices, R_hand):
+    """cos of the angle between the palm (hand-local +z turned by R_hand) and the direction from
+    the joint nearest the object to its nearest vertex; None where they (nearly) touch."""
+    d = np.linalg.norm(joints[:, None] - object_vertices[None], axis=2)
+    j, v = np.unravel_index(np.argmin(d), d.shape)
+    if d[j, v] < 1e-3:
+        return None
+    towards = (object_vertices[v] - joints[j]) / d[j, v]
+    return float(R_hand[:, 2] @ towards)
+
+
+def test_generated_hands_grasp_their_objects(tree):
+    """The palm faces the object, as in ObMan's planned grasps: within 35 degrees of the way from
+    the contact joint to the object, read back from the written global rotation."""
+    cosines = []
+    for key, truth in tree.truth.items():
+        split, sid = key.split("/")
+        R_blender = cv2.Rodrigues(np.asarray(_raw(tree, split, sid)["hand_global_rot"], np.float64))[0]
+        c = _palm_towards_object(truth["joints_cv"], truth["object_cv"], np.diag(FLIP) @ R_blender)
+        if c is not None:
+            cosines.append(c)
+    assert len(cosines) >= 8
+    assert min(cosines) >= np.cos(np.radians(35)) - 1e-6, cosines
+
+
+def test_grasp_placement_by_brute_force():
+    """synth.place_hand_in_view: the minimum distance is the one asked for, the palm within the
+    cone; without ``palm`` the twist is uniform and the palm often faces away (the control)."""
+    from hodata.synthetic import synth
+
+    rng = np.random.default_rng(4)
+    joints = synth.hand_skeleton(rng)
+    obj = rng.normal(size=(200, 3)) * [0.03, 0.05, 0.03] + [0.0, 0.0, 0.6]
+    grasped, free = [], []
+    for palm, out in (((0.0, 0.0, 1.0), grasped), (None, free)):
+        for _ in range(60):
+            placed, low, R, t = synth.place_hand_in_view(joints, obj, 0.01, rng, palm=palm)
+            np.testing.assert_allclose(placed, joints @ R.T + t, atol=1e-12)
+            d = np.linalg.norm(placed[:, None] - obj[None], axis=2)
+            assert d.min() == pytest.approx(0.01, abs=1e-9) and d[low].min() == pytest.approx(0.01, abs=1e-9)
+            out.append(_palm_towards_object(placed, obj, R))
+    assert min(grasped) >= np.cos(np.radians(35)) - 1e-9
+    assert min(free) < 0  # uniform twist: some palms face away from the object
+
+
 def test_object_scale_is_applied_exactly_once(tree, train_out):
     z = np.load(train_out / "objects.npz", allow_pickle=False)
     ids = [str(x) for x in z["ids"]]
