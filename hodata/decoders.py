@@ -1,5 +1,6 @@
 """Decoding a hodata sample from the raw members a plain WebDataset reader yields — for users who
-read the shards with ``webdataset`` or ``wids`` instead of ``hodata.stream`` (``wids.ShardListDataset(shards, transformations=[])``).
+read the shards with ``webdataset`` or ``wids`` instead of ``hodata.stream`` (``wids.ShardListDataset(index, transformations=[], localname=lambda url: url)``: without
+``localname`` wids copies each local shard into ``/tmp/_wids_cache`` before reading it).
 
     import webdataset as wds
     from hodata.decoders import decode_sample

@@ -3,6 +3,8 @@ batches per rank, DDP on CPU, mixing, bad input, and a few training steps of a t
 
 import json
 import shutil
+from pathlib import Path
+from urllib.parse import unquote
 
 import cv2
 import numpy as np
@@ -405,11 +407,19 @@ def test_decode_sample_with_plain_webdataset_and_wids(dex_tree, tmp_path):
     assert g["joints3d"].shape == (21, 3) and g["intrinsics"].shape == (3, 3)
     import wids
 
-    wd = wids.ShardListDataset([{"url": u, "nsamples": n} for u, (_, n) in zip(urls, o.shards)], transformations=[])
-    w0 = decode_sample(wd[0])
-    assert w0["__key__"] == g["__key__"]
-    np.testing.assert_array_equal(w0["depth"], g["depth"])
-    np.testing.assert_array_equal(w0["joints3d"], g["joints3d"])
+    # As docs/reading.md says: the index file, and the shards read where they are (wids' default
+    # would copy every shard it touches into /tmp/_wids_cache first).
+    before = sorted(out.iterdir())
+    wd = wids.ShardListDataset(str(out / "shardindex.json"), transformations=[], localname=lambda url: url)
+    assert len(wd) == len(got)
+    for i in (0, len(got) - 1):
+        w = decode_sample(wd[i])
+        assert w["__key__"] == got[i]["__key__"]
+        np.testing.assert_array_equal(w["depth"], got[i]["depth"])
+        np.testing.assert_array_equal(w["joints3d"], got[i]["joints3d"])
+    copies = Path("/tmp/_wids_cache")
+    assert not (copies.is_dir() and any(str(tmp_path) in unquote(c.name) for c in copies.iterdir()))
+    assert sorted(out.iterdir()) == before  # nothing (a lock file) left in the output
 
 
 def test_batches_keep_the_documented_contract(outs):
