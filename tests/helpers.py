@@ -13,9 +13,10 @@ import numpy as np
 DISTANCES_MM = (9.9, 10.1, 3.0, 25.0)
 
 
-def run_hodata(*args, check=None):
-    """Run the real command line in a subprocess; returns CompletedProcess."""
-    p = subprocess.run([sys.executable, "-m", "hodata", *map(str, args)], capture_output=True, text=True)
+def run_hodata(*args, check=None, env=None):
+    """Run the real command line in a subprocess (``env``: its whole environment, default this
+    process's); returns CompletedProcess."""
+    p = subprocess.run([sys.executable, "-m", "hodata", *map(str, args)], capture_output=True, text=True, env=env)
     if check is not None:
         assert p.returncode == check, f"exit {p.returncode}\nstdout:\n{p.stdout}\nstderr:\n{p.stderr}"
     return p

@@ -234,8 +234,6 @@ def test_commands_on_a_remote_output_leave_nothing_in_the_temporary_directory(s0
     """The small files a command fetches (and, with HODATA_CACHE=off, its shards) go to folders of
     its own that it removes when it ends: a run per command, on one temporary directory."""
     import os
-    import subprocess
-    import sys
 
     _, url = _served(s0_val, server)
     tmp = tmp_path / "tmp"
@@ -243,7 +241,6 @@ def test_commands_on_a_remote_output_leave_nothing_in_the_temporary_directory(s0
     env = dict(os.environ, TMPDIR=str(tmp), HODATA_CACHE="off")
     for args in (["stats", url, "--out", tmp_path / "report"], ["verify", url],
                  ["inspect", url, "--index", "0", "--out", tmp_path / "one.png"]):
-        p = subprocess.run([sys.executable, "-m", "hodata", *map(str, args)], capture_output=True, text=True, env=env)
-        assert p.returncode == 0, p.stderr
+        run_hodata(*args, check=0, env=env)
         assert sorted(x.name for x in tmp.iterdir()) == [], args
     assert (tmp_path / "report" / "report.html").is_file() and (tmp_path / "one.png").is_file()
